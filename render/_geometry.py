@@ -1,0 +1,305 @@
+"""Analytic ray intersection for one ray against batches of spheres, planes and capped
+cylinders, plus normals, point-in-solid tests and the static layout of shape slots.
+
+Every solid is convex, so a line meets it at most twice: each kind returns the entry and
+exit parameters ``(t0, t1)`` of the whole line (``t0 <= t1``; ``inf`` where absent) and
+which part of the surface each is on. Self-intersection is avoided without an epsilon:
+a ray that leaves the surface of shape k on its outside cannot meet k again, and one that
+leaves it inwards can only meet k at its exit root (see `nearest_hit`).
+
+Quadratics use the forms of Haines et al., "Precision Improvements for Ray/Sphere
+Intersection" (Ray Tracing Gems, 2019, ch. 7): the discriminant is computed from the
+perpendicular distance, which stays accurate for objects far from the ray origin.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._scene import MATERIAL_TYPES, SHAPE_KINDS, Cylinders, Planes, Scene, Spheres, Structure
+
+INF = jnp.inf
+
+
+def dot(a, b):
+    return jnp.sum(a * b, axis=-1)
+
+
+def safe_sqrt(x):
+    """sqrt with value 0 and gradient 0 for x <= 0 (double-where)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1)), 0)
+
+
+def safe_div(a, b, fallback=0.0):
+    ok = b != 0
+    return jnp.where(ok, a / jnp.where(ok, b, 1), fallback)
+
+
+def normalize(v):
+    n2 = dot(v, v)[..., None]
+    ok = n2 > 0
+    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, n2, 1)), v)
+
+
+def _roots(b, c, disc):
+    """Both roots of t^2 + 2 b t + c = 0 given disc = b^2 - c computed accurately."""
+    hit = disc >= 0
+    sq = safe_sqrt(disc)
+    q = -(b + jnp.where(b >= 0, sq, -sq))
+    ta = q
+    tb = safe_div(c, q, fallback=0.0)
+    t0 = jnp.minimum(ta, tb)
+    t1 = jnp.maximum(ta, tb)
+    return jnp.where(hit, t0, INF), jnp.where(hit, t1, INF)
+
+
+# -- spheres ---------------------------------------------------------------------------
+def sphere_hits(o, d, s: Spheres):
+    """Entry/exit t of the line o + t d (d unit) with each sphere; parts are 0."""
+    f = o[None, :] - s.center  # (N, 3)
+    b = f @ d
+    perp = f - b[:, None] * d[None, :]
+    r2 = s.radius * s.radius
+    disc = r2 - dot(perp, perp)
+    c = dot(f, f) - r2
+    t0, t1 = _roots(b, c, disc)
+    zero = jnp.zeros(t0.shape, jnp.int32)
+    return t0, t1, zero, zero
+
+
+def sphere_normal(p, s: Spheres, idx):
+    return normalize(p - s.center[idx])
+
+
+def sphere_inside(p, s: Spheres):
+    f = p[None, :] - s.center
+    return dot(f, f) < s.radius * s.radius
+
+
+# -- planes ----------------------------------------------------------------------------
+def plane_hits(o, d, s: Planes):
+    denom = s.normal @ d
+    num = dot(s.point - o[None, :], s.normal)
+    ok = jnp.abs(denom) > 0
+    t = jnp.where(ok, num / jnp.where(ok, denom, 1), INF)
+    zero = jnp.zeros(t.shape, jnp.int32)
+    return t, jnp.full(t.shape, INF, t.dtype), zero, zero
+
+
+def plane_normal(p, s: Planes, idx):
+    return s.normal[idx] + 0 * p
+
+
+def plane_inside(p, s: Planes):
+    return dot(p[None, :] - s.point, s.normal) < 0
+
+
+def plane_uv(p, s: Planes, idx):
+    rel = p - s.point[idx]
+    u_axis = s.u_axis[idx]
+    v_axis = jnp.cross(s.normal[idx], u_axis)
+    return dot(rel, u_axis), dot(rel, v_axis)
+
+
+# -- capped cylinders ------------------------------------------------------------------
+def cylinder_hits(o, d, s: Cylinders):
+    """Entry/exit of the line with each capped cylinder. Parts: 0 side, 1 bottom, 2 top."""
+    a = s.axis
+    rel = o[None, :] - s.base
+    oz = dot(rel, a)
+    dz = a @ d
+    op = rel - oz[:, None] * a
+    dp = d[None, :] - dz[:, None] * a
+    A = dot(dp, dp)
+    B = dot(op, dp)
+    r2 = s.radius * s.radius
+    cr = jnp.cross(op, dp)
+    disc = A * r2 - dot(cr, cr)
+    C = dot(op, op) - r2
+    side_ok = (A > 0) & (disc >= 0)
+    sq = safe_sqrt(disc)
+    q = -(B + jnp.where(B >= 0, sq, -sq))
+    ts1 = safe_div(q, A, INF)
+    ts2 = safe_div(C, q, INF)
+    cand = []
+    for ts in (ts1, ts2):
+        z = oz + ts * dz
+        ok = side_ok & (z >= 0) & (z <= s.height) & jnp.isfinite(ts)
+        cand.append((jnp.where(ok, ts, jnp.nan), 0))
+    for zc, part in ((0.0, 1), (None, 2)):
+        target = 0.0 if zc is not None else s.height
+        tc = safe_div(target - oz, dz, INF)
+        pr = op + tc[:, None] * dp
+        ok = (jnp.abs(dz) > 0) & (dot(pr, pr) <= r2) & jnp.isfinite(tc)
+        cand.append((jnp.where(ok, tc, jnp.nan), part))
+    ts = jnp.stack([c[0] for c in cand], axis=-1)  # (N, 4)
+    parts = jnp.array([c[1] for c in cand], jnp.int32)
+    valid = ~jnp.isnan(ts)
+    t_lo = jnp.where(valid, ts, INF)
+    t_hi = jnp.where(valid, ts, -INF)
+    i0 = jnp.argmin(t_lo, axis=-1)
+    i1 = jnp.argmax(t_hi, axis=-1)
+    any_ok = jnp.any(valid, axis=-1)
+    t0 = jnp.where(any_ok, jnp.min(t_lo, axis=-1), INF)
+    t1 = jnp.where(any_ok, jnp.max(t_hi, axis=-1), INF)
+    return t0, t1, parts[i0], parts[i1]
+
+
+def cylinder_normal(p, s: Cylinders, idx, part):
+    a = s.axis[idx]
+    rel = p - s.base[idx]
+    radial = rel - dot(rel, a)[..., None] * a
+    n_side = normalize(radial)
+    return jnp.where((part == 0)[..., None], n_side, jnp.where((part == 1)[..., None], -a, a))
+
+
+def cylinder_inside(p, s: Cylinders):
+    rel = p[None, :] - s.base
+    z = dot(rel, s.axis)
+    radial = rel - z[:, None] * s.axis
+    return (z > 0) & (z < s.height) & (dot(radial, radial) < s.radius * s.radius)
+
+
+# -- static layout of slots ------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Static tables over shape *slots* (shapes in kind order: spheres, planes,
+    cylinders), derived from a scene's structure."""
+
+    kind: np.ndarray  # (S,) index into SHAPE_KINDS
+    kind_index: np.ndarray  # (S,)
+    mtype: np.ndarray  # (S,) index into MATERIAL_TYPES
+    mindex: np.ndarray  # (S,)
+    priority: np.ndarray  # (S,)
+    medium: np.ndarray  # (S,) index into the media list, -1 for opaque shapes
+    file_index: np.ndarray  # (S,) position of the shape in the scene file
+    media: np.ndarray  # (M,) slot of each medium
+    translucent_slots: np.ndarray  # (T,) slots with translucent material
+    counts: tuple[int, int, int]
+
+    @property
+    def n_slots(self) -> int:
+        return len(self.kind)
+
+    @property
+    def n_media(self) -> int:
+        return len(self.media)
+
+
+@functools.lru_cache(maxsize=64)
+def layout(structure: Structure) -> Layout:
+    order = sorted(range(len(structure.shapes)), key=lambda i: (SHAPE_KINDS.index(structure.shapes[i].kind), structure.shapes[i].index))
+    shapes = [structure.shapes[i] for i in order]
+    kind = np.array([SHAPE_KINDS.index(s.kind) for s in shapes], np.int32)
+    mtype = np.array([MATERIAL_TYPES.index(s.mtype) for s in shapes], np.int32)
+    medium = -np.ones(len(shapes), np.int32)
+    media = []
+    for slot, s in enumerate(shapes):
+        if s.mtype in ("dielectric", "translucent"):
+            medium[slot] = len(media)
+            media.append(slot)
+    counts = tuple(int(np.sum(kind == k)) for k in range(3))
+    return Layout(
+        kind=kind,
+        kind_index=np.array([s.index for s in shapes], np.int32),
+        mtype=mtype,
+        mindex=np.array([s.mindex for s in shapes], np.int32),
+        priority=np.array([s.priority for s in shapes], np.int32),
+        medium=medium,
+        file_index=np.array(order, np.int32),
+        media=np.array(media, np.int32),
+        translucent_slots=np.array([i for i, s in enumerate(shapes) if s.mtype == "translucent"], np.int32),
+        counts=counts,
+    )
+
+
+def all_hits(scene: Scene, o, d):
+    """(t0, t1, part0, part1) of the line with every shape slot, each (S,)."""
+    parts = []
+    for kind, fn, batch in (("sphere", sphere_hits, scene.spheres), ("plane", plane_hits, scene.planes), ("cylinder", cylinder_hits, scene.cylinders)):
+        n = layout(scene.structure).counts[SHAPE_KINDS.index(kind)]
+        if n:
+            parts.append(fn(o, d, batch))
+    if not parts:
+        z = jnp.zeros((0,), o.dtype)
+        zi = jnp.zeros((0,), jnp.int32)
+        return z, z, zi, zi
+    return tuple(jnp.concatenate([p[i] for p in parts]) for i in range(4))
+
+
+def first_positive(t0, t1, part0, part1, skip_near=None, skip_all=None):
+    """The nearest root t > 0 per slot, honouring the surface just left."""
+    near_ok = t0 > 0
+    if skip_near is not None:
+        near_ok = near_ok & ~skip_near
+    t = jnp.where(near_ok, t0, jnp.where(t1 > 0, t1, INF))
+    part = jnp.where(near_ok, part0, part1)
+    if skip_all is not None:
+        t = jnp.where(skip_all, INF, t)
+    return t, part
+
+
+class Hit(NamedTuple):
+    t: jnp.ndarray  # distance, inf on a miss
+    slot: jnp.ndarray  # shape slot, or n_slots + j for sphere light j, or -1 on a miss
+    part: jnp.ndarray
+
+
+def nearest_hit(scene: Scene, o, d, last_slot, last_inward, *, lights=True, exclude_light=-1) -> Hit:
+    """Nearest intersection of the ray with every shape (and sphere light).
+
+    `last_slot` is the shape the ray starts on (-1: none); `last_inward` says whether the
+    ray goes into that solid (True) or away from it (False).
+    """
+    lay = layout(scene.structure)
+    S = lay.n_slots
+    t0, t1, p0, p1 = all_hits(scene, o, d)
+    slots = jnp.arange(S)
+    is_last = slots == last_slot
+    t, part = first_positive(t0, t1, p0, p1, skip_near=is_last, skip_all=is_last & ~last_inward)
+    if lights and scene.sphere_lights.radius.shape[0]:
+        lt0, lt1, lp0, lp1 = sphere_hits(o, d, scene.sphere_lights)
+        lt, lpart = first_positive(lt0, lt1, lp0, lp1)
+        lt = jnp.where(jnp.arange(lt.shape[0]) == exclude_light, INF, lt)
+        t = jnp.concatenate([t, lt])
+        part = jnp.concatenate([part, lpart])
+    if t.shape[0] == 0:
+        return Hit(jnp.asarray(INF, o.dtype), jnp.asarray(-1, jnp.int32), jnp.asarray(0, jnp.int32))
+    i = jnp.argmin(t)
+    tmin = t[i]
+    slot = jnp.where(jnp.isfinite(tmin), i, -1).astype(jnp.int32)
+    return Hit(tmin, slot, part[i])
+
+
+def slot_normal(scene: Scene, p, slot, part):
+    """Outward unit normal of shape `slot` at point p on its surface."""
+    lay = layout(scene.structure)
+    kind = jnp.asarray(lay.kind)[jnp.clip(slot, 0, max(lay.n_slots - 1, 0))]
+    kidx = jnp.asarray(lay.kind_index)[jnp.clip(slot, 0, max(lay.n_slots - 1, 0))]
+    n = jnp.zeros_like(p)
+    if lay.counts[0]:
+        n = jnp.where(kind == 0, sphere_normal(p, scene.spheres, jnp.clip(kidx, 0, lay.counts[0] - 1)), n)
+    if lay.counts[1]:
+        n = jnp.where(kind == 1, plane_normal(p, scene.planes, jnp.clip(kidx, 0, lay.counts[1] - 1)), n)
+    if lay.counts[2]:
+        n = jnp.where(kind == 2, cylinder_normal(p, scene.cylinders, jnp.clip(kidx, 0, lay.counts[2] - 1), part), n)
+    return n
+
+
+def inside_media(scene: Scene, p):
+    """(M,) bool: which media solids contain point p."""
+    lay = layout(scene.structure)
+    parts = []
+    for k, fn, batch in ((0, sphere_inside, scene.spheres), (1, plane_inside, scene.planes), (2, cylinder_inside, scene.cylinders)):
+        if lay.counts[k]:
+            parts.append(fn(p, batch))
+    if not parts or lay.n_media == 0:
+        return jnp.zeros((lay.n_media,), bool)
+    inside = jnp.concatenate(parts)
+    return inside[jnp.asarray(lay.media)]

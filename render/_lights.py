@@ -1,0 +1,168 @@
+"""Next-event estimation: light samples and shadow rays.
+
+`sample_lights` returns, for one shading point, every light sample as a direction, a
+distance and ``li`` = incident radiance / (pdf in solid angle x samples per light), so
+that irradiance is ``sum(li * cos) * visibility``: point and directional lights are
+deltas (one sample each); sphere lights are sampled uniformly in the cone they subtend;
+the environment is sampled cosine-weighted about the normal (``env="cosine"``) or
+uniformly over the sphere (``env="sphere"``, for points inside a medium).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+import dipole
+
+from . import _media
+from ._geometry import dot, layout, nearest_hit, normalize, safe_div, slot_normal, sphere_hits
+from ._sampling import cosine_hemisphere, uniform_cone, uniform_sphere
+from ._scene import Scene
+
+
+class LightSamples(NamedTuple):
+    wi: jnp.ndarray  # (K, 3) unit direction towards the light
+    dist: jnp.ndarray  # (K,) distance to the light (inf for directional/environment)
+    li: jnp.ndarray  # (K, 3) radiance / (pdf * samples)
+    light: jnp.ndarray  # (K,) sphere-light index the sample lands on, -1 otherwise
+
+
+def n_random_lights(scene: Scene) -> int:
+    """How many 2D random samples `sample_lights` consumes."""
+    n = scene.sphere_lights.radius.shape[0] + int(scene.has_environment)
+    return n * scene.settings.light_samples
+
+
+def has_lights(scene: Scene) -> bool:
+    return (scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0]
+            + n_random_lights(scene)) > 0
+
+
+def sample_lights(scene: Scene, p, n, u, *, env: str = "cosine") -> LightSamples:
+    """All light samples at point p (normal n, used by env="cosine"). u: (K_random, 2)."""
+    dt = p.dtype
+    ls = scene.settings.light_samples
+    wis, dists, lis, ids = [], [], [], []
+    pl = scene.point_lights
+    if pl.position.shape[0]:
+        v = pl.position - p
+        d2 = dot(v, v)
+        wis.append(normalize(v))
+        dists.append(jnp.sqrt(d2))
+        lis.append(safe_div(pl.intensity, d2[:, None]))
+        ids.append(jnp.full(d2.shape, -1))
+    dl = scene.directional_lights
+    if dl.direction.shape[0]:
+        k = dl.direction.shape[0]
+        wis.append(-dl.direction)
+        dists.append(jnp.full((k,), jnp.inf, dt))
+        lis.append(dl.irradiance)
+        ids.append(jnp.full((k,), -1))
+    used = 0
+    sl = scene.sphere_lights
+    ns = sl.radius.shape[0]
+    if ns:
+        uu = u[: ns * ls].reshape(ns, ls, 2)
+        used = ns * ls
+        v = sl.center - p
+        dc2 = dot(v, v)
+        axis = normalize(v)
+        sin2 = jnp.clip(safe_div(sl.radius**2, dc2, 1.0), 0, 1)
+        one_minus_cos = sin2 / (1 + jnp.sqrt(1 - sin2))  # 1 - cos_max, accurate for small lights
+        outside = dc2 > sl.radius**2
+        cos_max = jnp.where(outside, 1 - one_minus_cos, -1.0)
+        solid = 2 * jnp.pi * jnp.where(outside, one_minus_cos, 2.0)
+        wi = jax.vmap(lambda a, c, uv: uniform_cone(uv[:, 0], uv[:, 1], a[None, :], c), in_axes=(0, 0, 0))(axis, cos_max, uu)
+        # distance to the sphere along wi (nearest root in front)
+        def dist_to(light_c, light_r, w):
+            f = p - light_c
+            b = dot(f, w)
+            perp = f - b[:, None] * w
+            disc = light_r**2 - dot(perp, perp)
+            sq = jnp.sqrt(jnp.maximum(disc, 0))
+            t0 = -b - sq
+            t1 = -b + sq
+            return jnp.where(t0 > 0, t0, jnp.maximum(t1, 0))
+        dist = jax.vmap(dist_to)(sl.center, sl.radius, wi)
+        li = (sl.radiance * solid[:, None] / ls)[:, None, :] * jnp.ones((ns, ls, 1), dt)
+        wis.append(wi.reshape(-1, 3))
+        dists.append(dist.reshape(-1))
+        lis.append(li.reshape(-1, 3))
+        ids.append(jnp.repeat(jnp.arange(ns), ls))
+    if scene.has_environment:
+        uu = u[used: used + ls]
+        L = scene.environment.radiance
+        if env == "cosine":
+            wi = cosine_hemisphere(uu[:, 0], uu[:, 1], n[None, :])
+            cos = jnp.maximum(dot(wi, n[None, :]), 0)
+            li = safe_div(jnp.pi * L[None, :], cos[:, None] * ls, 0.0)
+        else:
+            wi = uniform_sphere(uu[:, 0], uu[:, 1])
+            li = jnp.broadcast_to(4 * jnp.pi * L / ls, (ls, 3))
+        wis.append(wi)
+        dists.append(jnp.full((ls,), jnp.inf, dt))
+        lis.append(li)
+        ids.append(jnp.full((ls,), -1))
+    if not wis:
+        z = jnp.zeros((0, 3), dt)
+        return LightSamples(z, jnp.zeros((0,), dt), z, jnp.zeros((0,), jnp.int32))
+    return LightSamples(jnp.concatenate(wis), jnp.concatenate(dists), jnp.concatenate(lis),
+                        jnp.concatenate(ids).astype(jnp.int32))
+
+
+def visible(scene: Scene, p, wi, dist, slot, inward, light):
+    """True if nothing blocks the segment from p (on shape `slot`) along wi for dist."""
+    hit = nearest_hit(scene, p, wi, slot, inward, exclude_light=light)
+    return hit.t >= dist
+
+
+def transmittance(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inward, inside, light):
+    """Fraction of light reaching p from the light along wi, through dielectrics.
+
+    Each true dielectric interface on the way multiplies by its Fresnel transmittance
+    (1 - F_r), and each medium crossed by its Beer-Lambert attenuation; any opaque or
+    translucent shape blocks. The shadow ray is not refracted: this is the usual
+    approximation for lighting a translucent object inside glass. More than
+    `settings.shadow_crossings` interfaces count as blocked.
+    """
+    lay = layout(scene.structure)
+    S = lay.n_slots
+    mtype = jnp.asarray(lay.mtype)
+    medium_of = jnp.asarray(lay.medium)
+
+    def step(carry, _):
+        o, T, ins, last, inw, left, done = carry
+        hit = nearest_hit(scene, o, wi, last, inw, exclude_light=light)
+        reach = hit.t >= left
+        s = jnp.clip(hit.slot, 0, max(S - 1, 0))
+        is_diel = (hit.slot >= 0) & (hit.slot < S) & (mtype[s] == 2)
+        _, ext = _media.current(table, ins)
+        seg = jnp.minimum(hit.t, left)
+        T_new = T * jnp.exp(-ext * jnp.where(jnp.isfinite(seg), seg, 0.0))
+        q = o + jnp.where(jnp.isfinite(hit.t), hit.t, 0.0) * wi
+        nrm = slot_normal(scene, q, hit.slot, hit.part)
+        med = medium_of[s]
+        iface = _media.is_interface(table, ins, med)
+        n1, _ = _media.current(table, ins)
+        ins2 = _media.toggled(ins, med)
+        n2, _ = _media.current(table, ins2)
+        c = jnp.abs(dot(wi, nrm))
+        ft = 1 - dipole.fresnel_reflectance(c, n2 / n1)
+        T_cross = T_new * jnp.where(iface, ft, 1.0)
+        finish = done | reach
+        blocked = ~finish & ~is_diel
+        T_out = jnp.where(done, T, jnp.where(reach, T_new, jnp.where(blocked, 0.0, T_cross)))
+        nxt = (
+            jnp.where(finish | blocked, o, q), T_out, jnp.where(finish | blocked, ins, ins2),
+            jnp.where(finish | blocked, last, hit.slot), jnp.where(finish | blocked, inw, dot(wi, nrm) < 0),
+            jnp.where(finish | blocked, left, left - hit.t), finish | blocked,
+        )
+        return nxt, None
+
+    T0 = jnp.ones((3,), p.dtype)
+    init = (p, T0, inside, jnp.asarray(slot, jnp.int32), jnp.asarray(inward), dist, jnp.asarray(False))
+    (o, T, _, _, _, _, done), _ = jax.lax.scan(step, init, None, length=scene.settings.shadow_crossings + 1)
+    return jnp.where(done, T, 0.0)

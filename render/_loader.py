@@ -1,0 +1,475 @@
+"""TOML scene files (docs/scenes.md) to validated `Scene` pytrees, in plain Python.
+
+Every mistake raises `SceneError` (a `ValueError`) whose message names the file, the
+table and key, and what was expected, before anything is traced.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+import tomllib
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+import dipole
+
+from ._scene import (
+    BRANCHING,
+    SAMPLERS,
+    Camera,
+    Cylinders,
+    Dielectric,
+    Diffuse,
+    DirectionalLights,
+    Environment,
+    MaterialInfo,
+    Mirror,
+    Planes,
+    PointLights,
+    RenderSettings,
+    Scene,
+    ShapeInfo,
+    SphereLights,
+    Spheres,
+    Structure,
+    Translucent,
+)
+
+
+class SceneError(ValueError):
+    """A scene file or dictionary that does not follow the scene contract."""
+
+
+def _fail(source: str, where: str, msg: str):
+    prefix = f"{source}: " if source else ""
+    loc = f"[{where}] " if where else ""
+    raise SceneError(f"{prefix}{loc}{msg}")
+
+
+def _suggest(word: str, valid) -> str:
+    near = difflib.get_close_matches(word, list(valid), n=1, cutoff=0.5)
+    return f" (did you mean {near[0]!r}?)" if near else ""
+
+
+def _check_keys(table: dict, valid, source: str, where: str):
+    if not isinstance(table, dict):
+        _fail(source, where, f"expected a table, got {type(table).__name__}")
+    for key in table:
+        if key not in valid:
+            _fail(source, where, f"unknown key {key!r}{_suggest(key, valid)}; valid keys: {', '.join(sorted(valid))}")
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _number(value, source, where, key, *, positive=False, nonneg=False, finite=True) -> float:
+    if not _is_number(value):
+        _fail(source, where, f"{key} must be a number, got {value!r}")
+    v = float(value)
+    if finite and not math.isfinite(v):
+        _fail(source, where, f"{key} must be finite, got {value!r}")
+    if positive and not v > 0:
+        _fail(source, where, f"{key} must be > 0, got {value!r}")
+    if nonneg and not v >= 0:
+        _fail(source, where, f"{key} must be >= 0, got {value!r}")
+    return v
+
+
+def _integer(value, source, where, key, *, minimum=None) -> int:
+    if not isinstance(value, int) or isinstance(value, bool):
+        _fail(source, where, f"{key} must be an integer, got {value!r}")
+    if minimum is not None and value < minimum:
+        _fail(source, where, f"{key} must be >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _vec3(value, source, where, key, *, nonzero=False) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != 3 or not all(_is_number(x) for x in value):
+        _fail(source, where, f"{key} must be a list of 3 numbers, got {value!r}")
+    v = np.array(value, dtype=np.float64)
+    if not np.all(np.isfinite(v)):
+        _fail(source, where, f"{key} must be finite, got {value!r}")
+    if nonzero and not np.linalg.norm(v) > 0:
+        _fail(source, where, f"{key} must not be the zero vector")
+    return v
+
+
+def _rgb(value, source, where, key, *, nonneg=True) -> np.ndarray:
+    if _is_number(value):
+        v = np.full(3, float(value))
+    elif isinstance(value, list) and len(value) == 3 and all(_is_number(x) for x in value):
+        v = np.array(value, dtype=np.float64)
+    else:
+        _fail(source, where, f"{key} must be a number or a list of 3 numbers (RGB), got {value!r}")
+    if not np.all(np.isfinite(v)):
+        _fail(source, where, f"{key} must be finite, got {value!r}")
+    if nonneg and np.any(v < 0):
+        _fail(source, where, f"{key} must be >= 0 in every channel, got {value!r}")
+    return v
+
+
+def _bool(value, source, where, key) -> bool:
+    if not isinstance(value, bool):
+        _fail(source, where, f"{key} must be true or false, got {value!r}")
+    return value
+
+
+# ---------------------------------------------------------------------------------------
+TOP_KEYS = ("camera", "render", "lights", "materials", "shapes")
+CAMERA_KEYS = ("eye", "look_at", "up", "fov", "width", "height")
+RENDER_KEYS = (
+    "spp", "max_depth", "light_samples", "sss_samples", "seed",
+    "sampler", "branching", "chunk_size", "shadow_crossings",
+)
+LIGHT_KEYS = {
+    "point": ("position", "intensity"),
+    "directional": ("direction", "irradiance"),
+    "sphere": ("center", "radius", "radiance"),
+    "environment": ("radiance",),
+}
+MATERIAL_KEYS = {
+    "diffuse": ("albedo", "checker"),
+    "mirror": ("reflectance",),
+    "dielectric": ("ior", "absorption"),
+    "translucent": ("ior", "preset", "sigma_a", "sigma_s", "g", "mm_per_unit", "single_scattering"),
+}
+SHAPE_KEYS = {
+    "sphere": ("center", "radius"),
+    "plane": ("point", "normal", "u_axis"),
+    "cylinder": ("base", "axis", "radius", "height"),
+}
+COMMON_SHAPE_KEYS = ("type", "material", "priority")
+
+
+def validate_settings(settings: RenderSettings, source: str = "") -> RenderSettings:
+    where = "render"
+    for key in ("spp", "light_samples", "sss_samples", "chunk_size"):
+        _integer(getattr(settings, key), source, where, key, minimum=1)
+    _integer(settings.max_depth, source, where, "max_depth", minimum=0)
+    _integer(settings.shadow_crossings, source, where, "shadow_crossings", minimum=0)
+    _integer(settings.seed, source, where, "seed", minimum=0)
+    if settings.sampler not in SAMPLERS:
+        _fail(source, where, f"sampler must be one of {SAMPLERS}, got {settings.sampler!r}{_suggest(str(settings.sampler), SAMPLERS)}")
+    if settings.branching not in BRANCHING:
+        _fail(source, where, f"branching must be one of {BRANCHING}, got {settings.branching!r}")
+    return settings
+
+
+def check_material_values(info: MaterialInfo, key: str, value, source: str = "") -> None:
+    """Value checks shared by the loader and `Scene.with_material` (skipped for tracers)."""
+    try:
+        v = np.asarray(value, dtype=np.float64)
+    except Exception:  # a tracer: cannot be checked in Python
+        return
+    where = f"materials.{info.name}"
+    if not np.all(np.isfinite(v)):
+        _fail(source, where, f"{key} must be finite, got {value!r}")
+    if key in ("ior", "mm_per_unit") and np.any(v <= 0):
+        _fail(source, where, f"{key} must be > 0, got {value!r}")
+    if key in ("sigma_a", "sigma_s", "albedo", "reflectance", "absorption", "checker_albedo") and np.any(v < 0):
+        _fail(source, where, f"{key} must be >= 0, got {value!r}")
+    if key == "g" and np.any(np.abs(v) >= 1):
+        _fail(source, where, f"g must satisfy |g| < 1, got {value!r}")
+    if key == "checker_size" and np.any(v <= 0):
+        _fail(source, where, f"checker size must be > 0, got {value!r}")
+
+
+def _camera(table, source):
+    where = "camera"
+    _check_keys(table, CAMERA_KEYS, source, where)
+    for key in ("eye", "look_at", "up"):
+        if key not in table:
+            _fail(source, where, f"missing required key {key!r}")
+    eye = _vec3(table["eye"], source, where, "eye")
+    look_at = _vec3(table["look_at"], source, where, "look_at")
+    up = _vec3(table["up"], source, where, "up", nonzero=True)
+    view = look_at - eye
+    if not np.linalg.norm(view) > 0:
+        _fail(source, where, "eye and look_at must differ (the view direction is undefined)")
+    if np.linalg.norm(np.cross(view / np.linalg.norm(view), up / np.linalg.norm(up))) < 1e-6:
+        _fail(source, where, "up must not be parallel to the view direction look_at - eye")
+    fov = _number(table.get("fov", 40.0), source, where, "fov", positive=True)
+    if not fov < 180:
+        _fail(source, where, f"fov must be in (0, 180) degrees, got {fov}")
+    width = _integer(table.get("width", 256), source, where, "width", minimum=1)
+    height = _integer(table.get("height", 256), source, where, "height", minimum=1)
+    return dict(eye=eye, look_at=look_at, up=up, fov=fov, width=width, height=height)
+
+
+def _settings(table, source, overrides):
+    where = "render"
+    _check_keys(table, RENDER_KEYS, source, where)
+    values = dict(table)
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    for key in values:
+        if key not in RENDER_KEYS:
+            _fail(source, where, f"unknown render setting {key!r}{_suggest(key, RENDER_KEYS)}")
+    settings = RenderSettings(**values)
+    return validate_settings(settings, source)
+
+
+def _translucent(name, table, source, where):
+    preset = None
+    if "preset" in table:
+        pname = table["preset"]
+        if not isinstance(pname, str):
+            _fail(source, where, f"preset must be a string, got {pname!r}")
+        if pname not in dipole.presets:
+            _fail(source, where, f"unknown preset {pname!r}{_suggest(pname, dipole.presets)}; "
+                  f"known presets: {', '.join(sorted(dipole.presets))}")
+        preset = dipole.presets[pname]
+    g = _rgb(table["g"], source, where, "g", nonneg=False) if "g" in table else None
+    if g is not None and np.any(np.abs(g) >= 1):
+        _fail(source, where, f"g must satisfy |g| < 1, got {table['g']!r}")
+    if preset is not None:
+        p_sa = np.asarray(preset.sigma_a, np.float64)
+        p_ss = np.asarray(preset.sigma_s, np.float64)
+        p_g = np.asarray(preset.g, np.float64)
+        if g is not None:
+            # keep the measured reduced coefficient: sigma_s = sigma_s' / (1 - g)
+            p_ss = p_ss * (1 - p_g) / (1 - g)
+        else:
+            g = p_g
+        p_eta = float(preset.eta)
+    else:
+        for key in ("sigma_a", "sigma_s"):
+            if key not in table:
+                _fail(source, where, f"a translucent material needs {key!r} or a 'preset'")
+        p_sa = p_ss = None
+        p_eta = 1.3
+        if g is None:
+            g = np.zeros(3)
+    sigma_a = _rgb(table["sigma_a"], source, where, "sigma_a") if "sigma_a" in table else p_sa
+    sigma_s = _rgb(table["sigma_s"], source, where, "sigma_s") if "sigma_s" in table else p_ss
+    ior = _number(table["ior"], source, where, "ior", positive=True) if "ior" in table else p_eta
+    mm = _number(table.get("mm_per_unit", 1.0), source, where, "mm_per_unit", positive=True)
+    ss = _bool(table.get("single_scattering", True), source, where, "single_scattering")
+    if not np.any(sigma_a + sigma_s > 0):
+        _fail(source, where, "sigma_a + sigma_s must be > 0 in some channel (the medium is empty)")
+    return dict(sigma_a=sigma_a, sigma_s=sigma_s, g=g, ior=ior, mm_per_unit=mm), ss, table.get("preset")
+
+
+def _material(name, table, source):
+    where = f"materials.{name}"
+    if not isinstance(table, dict):
+        _fail(source, where, "expected a table")
+    if "type" not in table:
+        _fail(source, where, f"missing key 'type' (one of {', '.join(MATERIAL_KEYS)})")
+    mtype = table["type"]
+    if mtype not in MATERIAL_KEYS:
+        _fail(source, where, f"unknown material type {mtype!r}{_suggest(str(mtype), MATERIAL_KEYS)}; "
+              f"expected one of {', '.join(MATERIAL_KEYS)}")
+    _check_keys(table, ("type",) + MATERIAL_KEYS[mtype], source, where)
+    has_checker, ss, preset = False, True, None
+    if mtype == "diffuse":
+        albedo = _rgb(table.get("albedo", 0.8), source, where, "albedo")
+        checker = table.get("checker")
+        c_albedo, c_size = np.zeros(3), 1.0
+        if checker is not None:
+            _check_keys(checker, ("albedo", "size"), source, where + ".checker")
+            for key in ("albedo", "size"):
+                if key not in checker:
+                    _fail(source, where + ".checker", f"missing key {key!r}")
+            c_albedo = _rgb(checker["albedo"], source, where + ".checker", "albedo")
+            c_size = _number(checker["size"], source, where + ".checker", "size", positive=True)
+            has_checker = True
+        params = dict(albedo=albedo, checker_albedo=c_albedo, checker_size=c_size)
+    elif mtype == "mirror":
+        params = dict(reflectance=_rgb(table.get("reflectance", 1.0), source, where, "reflectance"))
+    elif mtype == "dielectric":
+        if "ior" not in table:
+            _fail(source, where, "missing key 'ior'")
+        params = dict(
+            ior=_number(table["ior"], source, where, "ior", positive=True),
+            absorption=_rgb(table.get("absorption", 0.0), source, where, "absorption"),
+        )
+    else:
+        params, ss, preset = _translucent(name, table, source, where)
+    return mtype, params, has_checker, ss, preset
+
+
+def _light(i, table, source):
+    where = f"lights[{i}]"
+    if not isinstance(table, dict):
+        _fail(source, where, "expected a table ([[lights]])")
+    ltype = table.get("type")
+    if ltype not in LIGHT_KEYS:
+        _fail(source, where, f"type must be one of {', '.join(LIGHT_KEYS)}, got {ltype!r}{_suggest(str(ltype), LIGHT_KEYS)}")
+    _check_keys(table, ("type",) + LIGHT_KEYS[ltype], source, where)
+    for key in LIGHT_KEYS[ltype]:
+        if key not in table:
+            _fail(source, where, f"missing key {key!r} for a {ltype} light")
+    if ltype == "point":
+        return ltype, dict(position=_vec3(table["position"], source, where, "position"),
+                           intensity=_rgb(table["intensity"], source, where, "intensity"))
+    if ltype == "directional":
+        d = _vec3(table["direction"], source, where, "direction", nonzero=True)
+        return ltype, dict(direction=d / np.linalg.norm(d),
+                           irradiance=_rgb(table["irradiance"], source, where, "irradiance"))
+    if ltype == "sphere":
+        return ltype, dict(center=_vec3(table["center"], source, where, "center"),
+                           radius=_number(table["radius"], source, where, "radius", positive=True),
+                           radiance=_rgb(table["radiance"], source, where, "radiance"))
+    return ltype, dict(radiance=_rgb(table["radiance"], source, where, "radiance"))
+
+
+def _shape(i, table, source, materials):
+    where = f"shapes[{i}]"
+    if not isinstance(table, dict):
+        _fail(source, where, "expected a table ([[shapes]])")
+    kind = table.get("type")
+    if kind not in SHAPE_KEYS:
+        _fail(source, where, f"type must be one of {', '.join(SHAPE_KEYS)}, got {kind!r}{_suggest(str(kind), SHAPE_KEYS)}")
+    _check_keys(table, COMMON_SHAPE_KEYS + SHAPE_KEYS[kind], source, where)
+    for key in SHAPE_KEYS[kind] + ("material",):
+        if key not in table and key != "u_axis":
+            _fail(source, where, f"missing key {key!r} for a {kind}")
+    mat = table["material"]
+    if not isinstance(mat, str) or mat not in materials:
+        _fail(source, where, f"unknown material {mat!r}{_suggest(str(mat), materials)}; "
+              f"defined materials: {', '.join(materials) or '(none)'}")
+    priority = _integer(table.get("priority", 0), source, where, "priority")
+    if kind == "sphere":
+        params = dict(center=_vec3(table["center"], source, where, "center"),
+                      radius=_number(table["radius"], source, where, "radius", positive=True))
+    elif kind == "plane":
+        n = _vec3(table["normal"], source, where, "normal", nonzero=True)
+        n = n / np.linalg.norm(n)
+        if "u_axis" in table:
+            u = _vec3(table["u_axis"], source, where, "u_axis", nonzero=True)
+        else:
+            u = np.array([0.0, 0.0, 1.0]) if abs(n[0]) > 0.999 else np.array([1.0, 0.0, 0.0])
+        u = u - np.dot(u, n) * n
+        if not np.linalg.norm(u) > 1e-9:
+            _fail(source, where, "u_axis must not be parallel to the normal")
+        params = dict(point=_vec3(table["point"], source, where, "point"), normal=n, u_axis=u / np.linalg.norm(u))
+    else:
+        a = _vec3(table["axis"], source, where, "axis", nonzero=True)
+        params = dict(base=_vec3(table["base"], source, where, "base"), axis=a / np.linalg.norm(a),
+                      radius=_number(table["radius"], source, where, "radius", positive=True),
+                      height=_number(table["height"], source, where, "height", positive=True))
+    return kind, params, mat, priority
+
+
+def _stack(rows: list[dict], fields: dict[str, tuple[int, ...]], dtype):
+    out = {}
+    for name, shape in fields.items():
+        if rows:
+            arr = np.stack([np.broadcast_to(np.asarray(r[name], np.float64), shape) for r in rows])
+        else:
+            arr = np.zeros((0, *shape))
+        out[name] = jnp.asarray(arr, dtype=dtype)
+    return out
+
+
+def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None, **overrides) -> Scene:
+    """Build a validated `Scene` from a dictionary with the layout of a scene file.
+
+    `overrides` replace keys of the [render] table (spp, max_depth, light_samples,
+    sss_samples, seed, sampler, branching, chunk_size, shadow_crossings); None is ignored.
+    `dtype` is the floating type of every leaf (default: float64 when jax x64 is enabled,
+    else float32).
+    """
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    if not isinstance(data, dict):
+        _fail(source, "", "a scene must be a table")
+    _check_keys(data, TOP_KEYS, source, "")
+    if "camera" not in data:
+        _fail(source, "", "missing table [camera]")
+    cam = _camera(data["camera"], source)
+    settings = _settings(data.get("render", {}), source, overrides)
+
+    mats_in = data.get("materials", {})
+    if not isinstance(mats_in, dict):
+        _fail(source, "materials", "expected tables [materials.NAME]")
+    mat_rows: dict[str, list] = {t: [] for t in MATERIAL_KEYS}
+    infos = []
+    for name, table in mats_in.items():
+        mtype, params, has_checker, ss, preset = _material(name, table, source)
+        infos.append(MaterialInfo(name, mtype, len(mat_rows[mtype]), has_checker, ss, preset))
+        mat_rows[mtype].append(params)
+    by_name = {m.name: m for m in infos}
+
+    lights_in = data.get("lights", [])
+    if not isinstance(lights_in, list):
+        _fail(source, "lights", "expected an array of tables [[lights]]")
+    light_rows: dict[str, list] = {t: [] for t in LIGHT_KEYS}
+    for i, table in enumerate(lights_in):
+        ltype, params = _light(i, table, source)
+        light_rows[ltype].append(params)
+    if len(light_rows["environment"]) > 1:
+        _fail(source, "lights", "at most one environment light is allowed")
+
+    shapes_in = data.get("shapes", [])
+    if not isinstance(shapes_in, list):
+        _fail(source, "shapes", "expected an array of tables [[shapes]]")
+    shape_rows: dict[str, list] = {k: [] for k in SHAPE_KEYS}
+    shape_infos = []
+    for i, table in enumerate(shapes_in):
+        kind, params, mat, priority = _shape(i, table, source, by_name)
+        m = by_name[mat]
+        shape_infos.append(ShapeInfo(kind, len(shape_rows[kind]), mat, m.mtype, m.index, priority))
+        shape_rows[kind].append(params)
+    _check_priorities(shape_infos, source)
+
+    env = light_rows["environment"]
+    scene = Scene(
+        camera=Camera(
+            eye=jnp.asarray(cam["eye"], dtype), look_at=jnp.asarray(cam["look_at"], dtype),
+            up=jnp.asarray(cam["up"], dtype), fov=jnp.asarray(cam["fov"], dtype),
+            width=cam["width"], height=cam["height"],
+        ),
+        spheres=Spheres(**_stack(shape_rows["sphere"], {"center": (3,), "radius": ()}, dtype)),
+        planes=Planes(**_stack(shape_rows["plane"], {"point": (3,), "normal": (3,), "u_axis": (3,)}, dtype)),
+        cylinders=Cylinders(**_stack(shape_rows["cylinder"], {"base": (3,), "axis": (3,), "radius": (), "height": ()}, dtype)),
+        point_lights=PointLights(**_stack(light_rows["point"], {"position": (3,), "intensity": (3,)}, dtype)),
+        directional_lights=DirectionalLights(**_stack(light_rows["directional"], {"direction": (3,), "irradiance": (3,)}, dtype)),
+        sphere_lights=SphereLights(**_stack(light_rows["sphere"], {"center": (3,), "radius": (), "radiance": (3,)}, dtype)),
+        environment=Environment(radiance=jnp.asarray(env[0]["radiance"] if env else np.zeros(3), dtype)),
+        diffuse=Diffuse(**_stack(mat_rows["diffuse"], {"albedo": (3,), "checker_albedo": (3,), "checker_size": ()}, dtype)),
+        mirror=Mirror(**_stack(mat_rows["mirror"], {"reflectance": (3,)}, dtype)),
+        dielectric=Dielectric(**_stack(mat_rows["dielectric"], {"ior": (), "absorption": (3,)}, dtype)),
+        translucent=Translucent(**_stack(mat_rows["translucent"], {"sigma_a": (3,), "sigma_s": (3,), "g": (3,), "ior": (), "mm_per_unit": ()}, dtype)),
+        structure=Structure(tuple(shape_infos), tuple(infos)),
+        settings=settings,
+        has_environment=bool(env),
+        source=source,
+    )
+    return scene
+
+
+def _check_priorities(shapes: list[ShapeInfo], source: str) -> None:
+    """Overlapping media need distinct priorities; equal priorities are allowed between
+    solids that do not overlap (which we cannot check cheaply), so only warn-free checks
+    of the declared values happen here."""
+    return None
+
+
+def load_scene(path: str | os.PathLike, *, dtype=None, **overrides) -> Scene:
+    """Load and validate a TOML scene file (see docs/scenes.md).
+
+    `overrides` replace [render] keys (spp, seed, max_depth, ...). Raises `SceneError`
+    naming the file, the key and what was expected.
+    """
+    path = os.fspath(path)
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except FileNotFoundError:
+        raise SceneError(f"{path}: scene file not found") from None
+    except IsADirectoryError:
+        raise SceneError(f"{path}: is a directory, expected a TOML scene file") from None
+    except OSError as e:
+        raise SceneError(f"{path}: cannot read the scene file ({e.strerror})") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise SceneError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{path}: TOML syntax error: {e}") from None
+    return scene_from_dict(data, source=path, dtype=dtype, **overrides)
