@@ -1,9 +1,16 @@
 """Physics of light in translucent media on plain arrays: Fresnel terms and the dipole BSSRDF.
 
-Nothing here knows about rays, cameras or images.
+Nothing here knows about rays, cameras or images. Conventions: eta = n_inside / n_outside;
+coefficients in 1/mm, distances in mm, R_d(r) and area densities in 1/mm^2; per-channel
+parameters are RGB arrays of shape (3,). Functions are written for one sample and lift
+with `jax.vmap`.
 """
 
 from ._fresnel import (
+    boundary_term as boundary_term,
+    diffuse_fresnel as diffuse_fresnel,
+    diffuse_fresnel_reflectance as diffuse_fresnel_reflectance,
+    diffuse_fresnel_reflectance_fit as diffuse_fresnel_reflectance_fit,
     fresnel_dielectric as fresnel_dielectric,
     fresnel_reflectance as fresnel_reflectance,
     fresnel_transmittance as fresnel_transmittance,

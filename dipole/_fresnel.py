@@ -19,7 +19,10 @@ angle and under total internal reflection.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
+
+from ._numerics import as_float, check_fdr
 
 
 def _orient(cos_theta_i: ArrayLike, eta: ArrayLike):
@@ -62,10 +65,12 @@ def fresnel_dielectric(
     cos_t = jnp.where(positive, jnp.sqrt(jnp.where(positive, cos2_t, 1)), 0)
     den_s = c + eta_seen * cos_t
     den_p = eta_seen * c + cos_t
-    ok = (den_s > 0) & (den_p > 0)
+    # Under TIR the denominators can be ~c (tiny at grazing incidence): mask them too, so
+    # the unselected branch cannot send inf - inf = NaN back through the where.
+    ok = positive & (den_s > 0) & (den_p > 0)
     r_s = (c - eta_seen * cos_t) / jnp.where(ok, den_s, 1)
     r_p = (eta_seen * c - cos_t) / jnp.where(ok, den_p, 1)
-    reflectance = jnp.where(positive & ok, 0.5 * (r_s * r_s + r_p * r_p), 1)
+    reflectance = jnp.where(ok, 0.5 * (r_s * r_s + r_p * r_p), 1)
     return reflectance, cos_t, eta_seen
 
 
@@ -91,3 +96,153 @@ def fresnel_transmittance(
 ) -> Float[Array, "*batch"]:
     """F_t = 1 - F_r, the transmitted fraction of energy (dimensionless)."""
     return 1 - fresnel_reflectance(cos_theta_i, eta)
+
+
+# ---------------------------------------------------------------------------------------
+# Diffuse Fresnel reflectance F_dr and the dipole boundary term A.
+# ---------------------------------------------------------------------------------------
+
+# Gauss-Legendre rule on [0, 1] in t, with mu = t^2 (nodes cluster at grazing incidence,
+# where the external reflectance has a near-kink of width sqrt(n^2 - 1) when n -> 1).
+# Weights absorb the Jacobian and the cosine: 2 mu dmu = 4 t^3 dt. Computed once in
+# float64 numpy; cast to the input dtype at call time.
+_GL_POINTS = 64
+_gl_x, _gl_w = np.polynomial.legendre.leggauss(_GL_POINTS)
+_gl_t = 0.5 * (_gl_x + 1)
+_GL_MU = _gl_t**2
+_GL_WEIGHT = 4 * (0.5 * _gl_w) * _gl_t**3
+del _gl_x, _gl_w, _gl_t
+
+
+def _external_reflectance(mu: Array, n: Array) -> Array:
+    """Exact F_r for light going from index 1 into index n >= 1, cosine mu > 0.
+
+    Same r_s, r_p as `fresnel_dielectric`, rewritten so that the common factor
+    (n^2 - 1) is explicit: with q = n cos_t = sqrt(mu^2 + n^2 - 1),
+    r_s = -(n^2 - 1) / (mu + q)^2 and r_p = (n^2 - 1)(mu^2 (n^2 + 1) - 1) / (n^2 mu + q)^2.
+    Hence F_r = 0 exactly at n = 1 and no cancellation near n = 1. Needs mu > 0.
+    """
+    n2m1 = (n - 1) * (n + 1)
+    q = jnp.sqrt(mu * mu + n2m1)
+    r_s = -n2m1 / (mu + q) ** 2
+    r_p = n2m1 * (mu * mu * (n * n + 1) - 1) / (n * n * mu + q) ** 2
+    return 0.5 * (r_s * r_s + r_p * r_p)
+
+
+def _external_diffuse_reflectance(n: Array) -> Array:
+    """E(n) = 2 int_0^1 F_r,ext(mu, n) mu dmu for n >= 1, by 64-point Gauss-Legendre."""
+    mu = jnp.asarray(_GL_MU, dtype=n.dtype)
+    weight = jnp.asarray(_GL_WEIGHT, dtype=n.dtype)
+    return jnp.sum(weight * _external_reflectance(mu, n[..., None]), axis=-1)
+
+
+def diffuse_fresnel_reflectance(
+    eta: Float[ArrayLike, "*batch"],
+) -> Float[Array, "*batch"]:
+    """Exact diffuse Fresnel reflectance F_dr for light hitting the boundary from inside.
+
+    Definition (J01 sec. 2; dipole.md sec. 2.3): F_dr = 2 int_0^1 F_r(mu) mu dmu, with F_r
+    the exact unpolarised reflectance for light going inside -> outside across a boundary
+    of relative index eta = n_inside / n_outside, mu the cosine inside.
+
+    Evaluation (no fit): let E(n) = 2 int_0^1 F_r,ext(c, n) c dc be the diffuse
+    reflectance for light arriving from the optically thinner side (no total internal
+    reflection, smooth integrand), computed by 64-point Gauss-Legendre quadrature in
+    t = sqrt(c) (absolute error < 1e-12 in float64 for n in [1, 3]).
+
+    - eta < 1: light inside goes into the denser medium, F_dr(eta) = E(1/eta).
+    - eta >= 1: split at the critical cosine mu_c = sqrt(1 - 1/eta^2). The TIR part is
+      exactly 2 int_0^mu_c mu dmu = 1 - 1/eta^2; on the rest substitute the outside
+      cosine c (mu dmu = c dc / eta^2, F_r symmetric in the two angles), which removes
+      the square-root kink at the critical angle: F_dr(eta) = 1 - (1 - E(eta)) / eta^2.
+
+    F_dr(1) = 0 exactly. F_dr is continuous at eta = 1 but has a kink there (physics,
+    not numerics): F_dr(1 + d) ~ 7d/3 and F_dr(1 - d) ~ d/3. The gradient at eta = 1
+    exactly is the right-hand one (about 2); gradients are finite for all eta > 0.
+
+    **Arguments:**
+
+    - `eta`: relative index n_inside / n_outside (dimensionless, > 0). Accurate for any
+      eta in [0.5, 3] (tested), and beyond.
+
+    **Returns:** F_dr in [0, 1) (dimensionless), in the dtype of `eta`.
+    """
+    (eta,) = as_float(eta)
+    eta = jnp.where(eta > 0, eta, 1)
+    above = eta >= 1
+    n = jnp.where(above, eta, 1 / eta)
+    e = _external_diffuse_reflectance(n)
+    with_tir = ((eta - 1) * (eta + 1) + e) / (eta * eta)
+    return jnp.where(above, with_tir, e)
+
+
+def diffuse_fresnel_reflectance_fit(
+    eta: Float[ArrayLike, "*batch"],
+) -> Float[Array, "*batch"]:
+    """Polynomial fits of F_dr (light hitting the boundary from inside), as used by J01.
+
+    - eta >= 1: Groenhuis et al. 1983 / Egan & Hilgeman, as printed in J01:
+      F_dr = -1.440/eta^2 + 0.710/eta + 0.668 + 0.0636 eta.
+    - eta < 1: d'Eon & Irving 2011 external-reflectance fit at x = 1/eta > 1 (Mitsuba 0.6
+      ``util.cpp`` fresnelDiffuseReflectance): 0.919317 - 3.4793/x + 6.75335/x^2
+      - 7.80989/x^3 + 4.98554/x^4 - 1.36881/x^5.
+
+    Error against the exact `diffuse_fresnel_reflectance` (measured on a grid, tested in
+    tests/test_dipole_fresnel_moments.py):
+
+    | eta        | max abs error | max rel error |
+    |------------|---------------|---------------|
+    | [0.5, 0.9] | 5e-5          | 0.15 %        |
+    | (0.9, 1)   | 2.2e-4        | large (F_dr -> 0) |
+    | [1, 1.2]   | 1.6e-3 (at 1) | large near 1  |
+    | [1.2, 2]   | 5.1e-4        | 0.1 %         |
+    | [2, 3]     | 1.6e-2        | 1.8 %         |
+
+    The fits are not 0 at eta = 1 (0.0016 from the right, 0.0002 from the left) and jump
+    by 0.0014 there; prefer the exact function near eta = 1.
+
+    **Arguments:**
+
+    - `eta`: relative index n_inside / n_outside (dimensionless, > 0).
+
+    **Returns:** F_dr (dimensionless), in the dtype of `eta`.
+    """
+    (eta,) = as_float(eta)
+    eta = jnp.where(eta > 0, eta, 1)
+    inv = 1 / eta
+    j01 = -1.440 * inv * inv + 0.710 * inv + 0.668 + 0.0636 * eta
+    # d'Eon-Irving in x = 1/eta is a polynomial in eta.
+    deon = 0.919317 + eta * (
+        -3.4793 + eta * (6.75335 + eta * (-7.80989 + eta * (4.98554 - 1.36881 * eta)))
+    )
+    return jnp.where(eta >= 1, j01, deon)
+
+
+def diffuse_fresnel(eta: Float[ArrayLike, "*batch"], *, fdr: str = "exact") -> Float[Array, "*batch"]:
+    """F_dr by the chosen method: ``fdr="exact"`` (quadrature, default) or ``"fit"``.
+
+    See `diffuse_fresnel_reflectance` and `diffuse_fresnel_reflectance_fit`. `fdr` is a
+    static Python string. Dimensionless in, dimensionless out.
+    """
+    check_fdr(fdr)
+    if fdr == "fit":
+        return diffuse_fresnel_reflectance_fit(eta)
+    return diffuse_fresnel_reflectance(eta)
+
+
+def boundary_term(eta: Float[ArrayLike, "*batch"], *, fdr: str = "exact") -> Float[Array, "*batch"]:
+    """Dipole boundary term A = (1 + F_dr) / (1 - F_dr) (J01 dipole section; dipole.md sec. 2.3).
+
+    The extrapolated boundary lies at height 2 A D above the surface. A = 1 exactly at
+    eta = 1 with the exact F_dr. Reference values with the J01 fit: A(1.3) = 2.6021,
+    A(1.5) = 3.9595; with the exact F_dr: A(1.3) = 2.6001, A(1.5) = 3.9547.
+
+    **Arguments:**
+
+    - `eta`: relative index n_inside / n_outside (dimensionless, > 0).
+    - `fdr`: ``"exact"`` (default) or ``"fit"``; static. Which F_dr to use.
+
+    **Returns:** A >= 1 (dimensionless).
+    """
+    f = diffuse_fresnel(eta, fdr=fdr)
+    return (1 + f) / (1 - f)
