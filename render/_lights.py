@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import dipole
 
 from . import _media
-from ._geometry import dot, layout, nearest_hit, normalize, safe_div, slot_normal, sphere_hits
+from ._geometry import INF, all_hits, dot, layout, nearest_hit, normalize, safe_div, slot_normal, sphere_hits
 from ._sampling import cosine_hemisphere, uniform_cone, uniform_sphere
 from ._scene import Scene
 
@@ -120,49 +120,62 @@ def visible(scene: Scene, p, wi, dist, slot, inward, light):
 
 
 def transmittance(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inward, inside, light):
-    """Fraction of light reaching p from the light along wi, through dielectrics.
+    """Fraction of light reaching p from the light along wi, through dielectrics (3,).
 
     Each true dielectric interface on the way multiplies by its Fresnel transmittance
     (1 - F_r), and each medium crossed by its Beer-Lambert attenuation; any opaque or
-    translucent shape blocks. The shadow ray is not refracted: this is the usual
-    approximation for lighting a translucent object inside glass. More than
-    `settings.shadow_crossings` interfaces count as blocked.
+    translucent shape, and any other sphere light, blocks. The shadow ray is not
+    refracted: the usual approximation for lighting a translucent object inside glass.
+
+    The line is intersected once with every shape; its crossings are then visited in
+    order (at most two per convex solid), so the cost is one intersection test plus a
+    short scan, whatever the number of interfaces.
     """
     lay = layout(scene.structure)
     S = lay.n_slots
-    mtype = jnp.asarray(lay.mtype)
+    dt = p.dtype
+    t0, t1, p0, p1 = all_hits(scene, p, wi)
+    slots = jnp.arange(S)
+    is_last = slots == slot
+    t0 = jnp.where(is_last, -INF, t0)  # the start point itself
+    t1 = jnp.where(is_last & ~inward, -INF, t1)
+    ts = jnp.concatenate([t0, t1])
+    parts = jnp.concatenate([p0, p1])
+    ids = jnp.concatenate([slots, slots])
+    on_path = (ts > 0) & (ts < dist)
+    diel = jnp.asarray(lay.mtype)[ids] == 2 if S else jnp.zeros((0,), bool)
+    blocked = jnp.any(on_path & ~diel)
+    if scene.sphere_lights.radius.shape[0]:
+        lt0, lt1, _, _ = sphere_hits(p, wi, scene.sphere_lights)
+        lt = jnp.where(lt0 > 0, lt0, lt1)
+        others = jnp.arange(lt.shape[0]) != light
+        blocked = blocked | jnp.any(others & (lt > 0) & (lt < dist))
+    key = jnp.where(on_path & diel, ts, INF)
+    order = jnp.argsort(key)
     medium_of = jnp.asarray(lay.medium)
 
-    def step(carry, _):
-        o, T, ins, last, inw, left, done = carry
-        hit = nearest_hit(scene, o, wi, last, inw, exclude_light=light)
-        reach = hit.t >= left
-        s = jnp.clip(hit.slot, 0, max(S - 1, 0))
-        is_diel = (hit.slot >= 0) & (hit.slot < S) & (mtype[s] == 2)
+    def cross(carry, j):
+        T, ins, t_prev = carry
+        t = key[j]
+        real = jnp.isfinite(t)
+        s = ids[j]
+        q = p + jnp.where(real, t, 0.0) * wi
+        nrm = slot_normal(scene, q, s, parts[j])
         _, ext = _media.current(table, ins)
-        seg = jnp.minimum(hit.t, left)
-        T_new = T * jnp.exp(-ext * jnp.where(jnp.isfinite(seg), seg, 0.0))
-        q = o + jnp.where(jnp.isfinite(hit.t), hit.t, 0.0) * wi
-        nrm = slot_normal(scene, q, hit.slot, hit.part)
+        seg = jnp.where(real, t - t_prev, 0.0)
         med = medium_of[s]
         iface = _media.is_interface(table, ins, med)
         n1, _ = _media.current(table, ins)
         ins2 = _media.toggled(ins, med)
         n2, _ = _media.current(table, ins2)
-        c = jnp.abs(dot(wi, nrm))
-        ft = 1 - dipole.fresnel_reflectance(c, n2 / n1)
-        T_cross = T_new * jnp.where(iface, ft, 1.0)
-        finish = done | reach
-        blocked = ~finish & ~is_diel
-        T_out = jnp.where(done, T, jnp.where(reach, T_new, jnp.where(blocked, 0.0, T_cross)))
-        nxt = (
-            jnp.where(finish | blocked, o, q), T_out, jnp.where(finish | blocked, ins, ins2),
-            jnp.where(finish | blocked, last, hit.slot), jnp.where(finish | blocked, inw, dot(wi, nrm) < 0),
-            jnp.where(finish | blocked, left, left - hit.t), finish | blocked,
-        )
-        return nxt, None
+        ft = 1 - dipole.fresnel_reflectance(jnp.abs(dot(wi, nrm)), n2 / n1)
+        T_new = T * jnp.exp(-ext * seg) * jnp.where(iface, ft, 1.0)
+        return (jnp.where(real, T_new, T), jnp.where(real, ins2, ins), jnp.where(real, t, t_prev)), None
 
-    T0 = jnp.ones((3,), p.dtype)
-    init = (p, T0, inside, jnp.asarray(slot, jnp.int32), jnp.asarray(inward), dist, jnp.asarray(False))
-    (o, T, _, _, _, _, done), _ = jax.lax.scan(step, init, None, length=scene.settings.shadow_crossings + 1)
-    return jnp.where(done, T, 0.0)
+    T = jnp.ones((3,), dt)
+    if S and lay.n_media:
+        (T, ins, t_last), _ = jax.lax.scan(cross, (T, inside, jnp.zeros((), dt)), order)
+        _, ext = _media.current(table, ins)
+        tail = jnp.where(jnp.isfinite(dist), dist - t_last, 0.0)
+        T = T * jnp.exp(-ext * tail)
+    return jnp.where(blocked, 0.0, T)

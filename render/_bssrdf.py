@@ -1,0 +1,217 @@
+"""The translucent material: J01's dipole BSSRDF plus single scattering, on any shape.
+
+At the point x_o where a camera path meets a translucent object (from outside),
+
+    L_d(x_o, w_o) = F_t(x_o, w_o) / pi * integral_A R_d(|x_i - x_o|) E_t(x_i) dA(x_i),
+    E_t(x_i)      = integral L_i(w) F_t(x_i, w) cos(theta) dw,
+
+i.e. S_d = (1/pi) F_t R_d F_t (Jensen et al. 2001, eq. 4-5, the normalisation the tests
+use). The points x_i are found with pbrt-v3's probe rays (``SeparableBSSRDF::Sample_Sp``):
+an axis is chosen (normal 1/2, tangents 1/4 each), a radius is sampled from the dipole
+profile of a channel chosen uniformly, and a segment of half-length sqrt(r_max^2 - r^2)
+along the axis is intersected with the same shape; one of its hits is picked uniformly.
+The pdf of x_i is the balance heuristic over the three axes and the three channels
+(``Pdf_Sp``), so the estimate stays bounded for every channel, and it works on spheres,
+planes and capped cylinders, across edges and caps.
+
+Single scattering (J01 sec. 2.3, estimator 2 of the formula sheet): a distance s is
+sampled along the refracted view ray (channel MIS over sigma_t e^(-sigma_t s)), each light
+is connected through the point where the straight line towards it leaves the object,
+and the light leg is attenuated over the refraction-corrected length s_i'.
+
+Irradiance at x_i is shadowed; when the object sits inside glass, shadow rays pass the
+dielectric interfaces weighted by their Fresnel transmittance (not refracted: the
+shadow ray keeps its direction), see `_lights.transmittance`.
+
+Sampling uses stop-gradient coefficients for both the sample positions and their pdf
+(rule (a), formula sheet sec. 3.4), so derivatives flow through R_d, S^(1) and F_t only.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+import dipole
+
+from . import _media
+from ._geometry import all_hits, dot, inside_media, layout, normalize, slot_normal
+from ._lights import n_random_lights, sample_lights, transmittance
+from ._sampling import onb, uniform
+from ._scene import Scene
+
+DIM_BSSRDF = 2048
+DIM_SINGLE = 2048 + 4096
+
+_AXIS_P = (0.5, 0.25, 0.25)
+
+
+def _material(scene: Scene, slot):
+    lay = layout(scene.structure)
+    tr = scene.translucent
+    mi = jnp.clip(jnp.asarray(lay.mindex)[jnp.clip(slot, 0, lay.n_slots - 1)], 0, tr.ior.shape[0] - 1)
+    return mi, tr.sigma_a[mi], tr.sigma_s[mi], tr.g[mi], tr.ior[mi], tr.mm_per_unit[mi]
+
+
+def _outside_media(scene: Scene, p, slot):
+    """Media around a point on the surface of `slot`, without the slot's own solid."""
+    lay = layout(scene.structure)
+    ins = inside_media(scene, p)
+    if lay.n_media == 0:
+        return ins
+    med = jnp.asarray(lay.medium)[jnp.clip(slot, 0, lay.n_slots - 1)]
+    return ins & (jnp.arange(lay.n_media) != med)
+
+
+def _light_transmittance(scene, table, p, wi, dist, slot, inside, light):
+    if scene.structure.has("dielectric"):
+        return transmittance(scene, table, p, wi, dist, slot, jnp.asarray(False), inside, light)
+    from ._lights import visible
+
+    return jnp.where(visible(scene, p, wi, dist, slot, jnp.asarray(False), light), 1.0, 0.0) * jnp.ones(3, p.dtype)
+
+
+def irradiance_in(scene: Scene, table, x, n, slot, ior, u):
+    """E_t(x) (3,): irradiance at x on `slot` transmitted through its boundary."""
+    ins = _outside_media(scene, x, slot)
+    n_out, _ = _media.current(table, ins)
+    eta = ior / n_out
+    ls = sample_lights(scene, x, n, u)
+    if ls.wi.shape[0] == 0:
+        return jnp.zeros(3, x.dtype)
+    cos = dot(ls.wi, n[None, :])
+    ft = dipole.fresnel_transmittance(jnp.maximum(cos, 0), eta)
+    T = jax.vmap(lambda w, d, li: _light_transmittance(scene, table, x, w, d, slot, ins, li))(ls.wi, ls.dist, ls.light)
+    lit = (cos > 0)[:, None]
+    return jnp.sum(jnp.where(lit, ls.li * (cos * ft)[:, None] * T, 0.0), axis=0)
+
+
+def _probe(scene: Scene, x_o, n_o, slot, u, coeffs_sg, mm):
+    """One probe-ray sample: (x_i, n_i, pdf of x_i per mm^2, valid)."""
+    sa, ss, g, eta = coeffs_sg
+    s_ax, t_ax = onb(n_o)
+    a = u[0]
+    vz = jnp.where(a < 0.5, n_o, jnp.where(a < 0.75, s_ax, t_ax))
+    vx = jnp.where(a < 0.5, s_ax, jnp.where(a < 0.75, t_ax, n_o))
+    vy = jnp.where(a < 0.5, t_ax, jnp.where(a < 0.75, n_o, s_ax))
+    ch = jnp.clip(jnp.floor(u[1] * 3).astype(jnp.int32), 0, 2)
+    r = dipole.sample_radius(u[2], u[3], sa, ss, g, eta)[ch]  # mm
+    r_max = dipole.max_radius(sa, ss, g, eta)[ch]
+    h = jnp.sqrt(jnp.maximum(r_max * r_max - r * r, 0)) / mm  # scene units
+    phi = 2 * jnp.pi * u[4]
+    start = x_o + (r / mm) * (jnp.cos(phi) * vx + jnp.sin(phi) * vy) - h * vz
+    t0, t1, p0, p1 = all_hits(scene, start, vz)
+    t0, t1, p0, p1 = t0[slot], t1[slot], p0[slot], p1[slot]
+    ok0 = (t0 >= 0) & (t0 <= 2 * h)
+    ok1 = (t1 >= 0) & (t1 <= 2 * h) & jnp.isfinite(t1)
+    n_found = ok0.astype(x_o.dtype) + ok1.astype(x_o.dtype)
+    take1 = jnp.where(ok0 & ok1, u[5] >= 0.5, ok1)
+    t = jnp.where(take1, t1, t0)
+    part = jnp.where(take1, p1, p0)
+    t = jnp.where(jnp.isfinite(t), t, 0.0)
+    x_i = start + t * vz
+    n_i = slot_normal(scene, x_i, slot, part)
+    d = (x_i - x_o) * mm
+    pdf = 0.0
+    for axis, pa in zip((n_o, s_ax, t_ax), _AXIS_P):
+        along = dot(d, axis)
+        r_a = jnp.sqrt(jnp.maximum(dot(d, d) - along * along, 0))
+        pc = dipole.radius_pdf(r_a, sa, ss, g, eta)
+        pdf = pdf + pa * jnp.mean(pc) * jnp.abs(dot(n_i, axis))
+    valid = (n_found > 0) & (r < r_max) & (pdf > 0)
+    pdf = jnp.where(valid, pdf / jnp.where(n_found > 0, n_found, 1.0), 1.0)
+    return x_i, n_i, pdf, valid
+
+
+def diffusion(scene: Scene, table, ev, seed, pid):
+    """F_t(x_o) / pi * integral R_d E_t dA, estimated with `sss_samples` probe points."""
+    dt = scene.dtype
+    N = scene.settings.sss_samples
+    K = n_random_lights(scene)
+    _, sa, ss, g, ior, mm = _material(scene, ev.slot)
+    n_out, _ = _media.current(table, ev.inside)
+    eta = ior / n_out
+    cos_o = jnp.clip(dot(ev.wo, ev.n), 0, 1)
+    ft_o = dipole.fresnel_transmittance(cos_o, eta)
+    sg = jax.lax.stop_gradient
+    coeffs_sg = (sg(sa), sg(ss), sg(g), sg(eta))
+    dims = DIM_BSSRDF + jnp.arange(N * (6 + 2 * K))
+    u = uniform(seed, pid, dims, dt).reshape(N, 6 + 2 * K)
+
+    def one(uj):
+        x_i, n_i, pdf, valid = _probe(scene, ev.p, ev.n, ev.slot, uj[:6], coeffs_sg, mm)
+        r = jnp.sqrt(dot(x_i - ev.p, x_i - ev.p)) * mm
+        rd = dipole.profile(r, sa, ss, g, eta)  # 1/mm^2
+        E = irradiance_in(scene, table, x_i, n_i, ev.slot, ior, uj[6:].reshape(K, 2))
+        return jnp.where(valid, rd * E / pdf, 0.0)
+
+    est = jnp.mean(jax.vmap(one)(u), axis=0)
+    return ft_o / jnp.pi * est
+
+
+def single(scene: Scene, table, ev, seed, pid):
+    """J01 single scattering S^(1) along the refracted view ray, `sss_samples` samples."""
+    dt = scene.dtype
+    lay = layout(scene.structure)
+    N = scene.settings.sss_samples
+    K = n_random_lights(scene)
+    mi, sa, ss, g, ior, mm = _material(scene, ev.slot)
+    n_out, _ = _media.current(table, ev.inside)
+    eta = ior / n_out
+    cos_o = jnp.clip(dot(ev.wo, ev.n), 0, 1)
+    _, cos_t, _ = dipole.fresnel_dielectric(cos_o, eta)
+    w_t = normalize(-ev.wo / eta + (cos_o / eta - cos_t) * ev.n)  # refracted view ray, inwards
+    sigma_t = sa + ss
+    sg = jax.lax.stop_gradient
+    st_sg = sg(sigma_t)
+    # how far the refracted view ray runs inside before leaving the object
+    t0v, t1v, _, _ = all_hits(scene, ev.p, w_t)
+    t_view = jnp.where(t1v[ev.slot] > 0, t1v[ev.slot], 0.0)
+    dims = DIM_SINGLE + jnp.arange(N * (2 + 2 * K))
+    u = uniform(seed, pid, dims, dt).reshape(N, 2 + 2 * K)
+    flags = jnp.asarray([m.single_scattering for m in scene.structure.materials if m.mtype == "translucent"])
+
+    def one(uj):
+        ch = jnp.clip(jnp.floor(uj[0] * 3).astype(jnp.int32), 0, 2)
+        s_o = dipole.sample_scatter_distance(uj[1], st_sg[ch])  # mm
+        pdf_s = jnp.mean(dipole.scatter_distance_pdf(s_o, st_sg))
+        inside = s_o / mm < t_view
+        x = ev.p + (jnp.where(inside, s_o, 0.0) / mm) * w_t
+        ls = sample_lights(scene, x, w_t, uj[2:].reshape(K, 2), env="sphere")
+        if ls.wi.shape[0] == 0:
+            return jnp.zeros(3, dt)
+
+        def light(wl, dist, li, lid):
+            t0, t1, p0, p1 = all_hits(scene, x, wl)
+            t_ex = jnp.where(t1[ev.slot] > 0, t1[ev.slot], 0.0)
+            x_i = x + t_ex * wl
+            n_i = slot_normal(scene, x_i, ev.slot, p1[ev.slot])
+            cos_i = jnp.clip(dot(wl, n_i), 0, 1)
+            ins_i = _outside_media(scene, x_i, ev.slot)
+            n_out_i, _ = _media.current(table, ins_i)
+            eta_i = ior / n_out_i
+            _, cos_ti, _ = dipole.fresnel_dielectric(cos_i, eta_i)
+            w_in = normalize(-wl / eta_i + (cos_i / eta_i - cos_ti) * n_i)  # refracted light, inwards
+            cos_phase = dot(w_in, -w_t)
+            f = dipole.single_scattering(s_o, t_ex * mm, cos_o, cos_i, cos_phase, sa, ss, g, eta_i)
+            # J01 writes the integral per outside solid angle; radiance transport adds the
+            # Jacobian of refraction at x_i and the n^2 law at both ends:
+            # (dw'/dw) eta_i^2 / eta_o^2 = cos_i / (cos_t_i eta_o^2).
+            f = f * jnp.where(cos_ti > 0, cos_i / jnp.where(cos_ti > 0, cos_ti, 1.0), 0.0) / (eta * eta)
+            T = _light_transmittance(scene, table, x_i, wl, dist - t_ex, ev.slot, ins_i, lid)
+            return jnp.where(cos_i > 0, f * li * T, 0.0)
+
+        L = jnp.sum(jax.vmap(light)(ls.wi, ls.dist, ls.li, ls.light), axis=0)
+        return jnp.where(inside, L / pdf_s, 0.0)
+
+    est = jnp.mean(jax.vmap(one)(u), axis=0)
+    return jnp.where(flags[mi], est, 0.0)
+
+
+def shade_translucent(scene: Scene, table, ev, seed, pid):
+    """Radiance leaving a translucent surface towards the camera, without the specular
+    reflection (which the path follows itself)."""
+    L = diffusion(scene, table, ev, seed, pid)
+    if any(m.single_scattering for m in scene.structure.materials if m.mtype == "translucent"):
+        L = L + single(scene, table, ev, seed, pid)
+    return L
