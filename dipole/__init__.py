@@ -15,3 +15,17 @@ from ._fresnel import (
     fresnel_reflectance as fresnel_reflectance,
     fresnel_transmittance as fresnel_transmittance,
 )
+from ._materials import (
+    ALBEDO_THRESHOLD as ALBEDO_THRESHOLD,
+    Preset as Preset,
+    UnknownPresetError as UnknownPresetError,
+    preset as preset,
+    presets as presets,
+    validity_notes as validity_notes,
+)
+from ._profile import (
+    DipoleCoefficients as DipoleCoefficients,
+    dipole_coefficients as dipole_coefficients,
+    profile as profile,
+    total_diffuse_reflectance as total_diffuse_reflectance,
+)

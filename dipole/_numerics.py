@@ -10,8 +10,10 @@ def as_float(*xs: ArrayLike) -> tuple[Array, ...]:
     """Cast the arguments to one common floating dtype, following the inputs.
 
     float32 inputs stay float32 (Python scalars are weakly typed and do not promote
-    them); integer-only or Python-scalar inputs get JAX's default float.
+    them); integer-only or Python-scalar inputs get JAX's default float. Lists and
+    tuples are converted with `jnp.asarray` first.
     """
+    xs = tuple(jnp.asarray(x) if isinstance(x, (list, tuple)) else x for x in xs)
     dtype = jnp.result_type(*xs, float)
     return tuple(jnp.asarray(x, dtype=dtype) for x in xs)
 
