@@ -109,7 +109,14 @@ def plane_uv(p, s: Planes, idx):
 
 # -- capped cylinders ------------------------------------------------------------------
 def cylinder_hits(o, d, s: Cylinders):
-    """Entry/exit of the line with each capped cylinder. Parts: 0 side, 1 bottom, 2 top."""
+    """Entry/exit of the line with each capped cylinder. Parts: 0 side, 1 bottom, 2 top.
+
+    Slab method: the line's interval inside the infinite cylinder, [s0, s1], is
+    intersected with its interval between the two cap planes, [z0, z1]; the entry is
+    max(s0, z0) and the exit min(s1, z1). Unlike testing each root against the other
+    surface (z of a side root in [0, h], radius of a cap root <= r), this cannot drop a
+    root where the side meets a cap: a ray through the rim always has both.
+    """
     a = s.axis
     rel = o[None, :] - s.base
     oz = dot(rel, a)
@@ -120,35 +127,31 @@ def cylinder_hits(o, d, s: Cylinders):
     B = dot(op, dp)
     r2 = s.radius * s.radius
     cr = jnp.cross(op, dp)
-    disc = A * r2 - dot(cr, cr)
+    disc = A * r2 - dot(cr, cr)  # = B^2 - A C, without the cancellation
     C = dot(op, op) - r2
-    side_ok = (A > 0) & (disc >= 0)
+    # the infinite cylinder: roots of A t^2 + 2 B t + C = 0
     sq = safe_sqrt(disc)
     q = -(B + jnp.where(B >= 0, sq, -sq))
-    ts1 = safe_div(q, A, INF)
-    ts2 = safe_div(C, q, INF)
-    cand = []
-    for ts in (ts1, ts2):
-        z = oz + ts * dz
-        ok = side_ok & (z >= 0) & (z <= s.height) & jnp.isfinite(ts)
-        cand.append((jnp.where(ok, ts, jnp.nan), 0))
-    for zc, part in ((0.0, 1), (None, 2)):
-        target = 0.0 if zc is not None else s.height
-        tc = safe_div(target - oz, dz, INF)
-        pr = op + tc[:, None] * dp
-        ok = (jnp.abs(dz) > 0) & (dot(pr, pr) <= r2) & jnp.isfinite(tc)
-        cand.append((jnp.where(ok, tc, jnp.nan), part))
-    ts = jnp.stack([c[0] for c in cand], axis=-1)  # (N, 4)
-    parts = jnp.array([c[1] for c in cand], jnp.int32)
-    valid = ~jnp.isnan(ts)
-    t_lo = jnp.where(valid, ts, INF)
-    t_hi = jnp.where(valid, ts, -INF)
-    i0 = jnp.argmin(t_lo, axis=-1)
-    i1 = jnp.argmax(t_hi, axis=-1)
-    any_ok = jnp.any(valid, axis=-1)
-    t0 = jnp.where(any_ok, jnp.min(t_lo, axis=-1), INF)
-    t1 = jnp.where(any_ok, jnp.max(t_hi, axis=-1), INF)
-    return t0, t1, parts[i0], parts[i1]
+    ra = safe_div(q, A, 0.0)
+    rb = jnp.where(q != 0, safe_div(C, q, 0.0), ra)  # q = 0: a double root at ra
+    along = ~(A > 0)  # parallel to the axis: inside the side for all t, or never
+    s_ok = jnp.where(along, C <= 0, disc >= 0)
+    s0 = jnp.where(along, -INF, jnp.minimum(ra, rb))
+    s1 = jnp.where(along, INF, jnp.maximum(ra, rb))
+    # the slab between the cap planes z = 0 and z = height
+    flat = dz == 0  # parallel to the caps
+    tb = safe_div(-oz, dz, 0.0)
+    tt = safe_div(s.height - oz, dz, 0.0)
+    z_ok = jnp.where(flat, (oz >= 0) & (oz <= s.height), True)
+    z0 = jnp.where(flat, -INF, jnp.minimum(tb, tt))
+    z1 = jnp.where(flat, INF, jnp.maximum(tb, tt))
+    t0 = jnp.maximum(s0, z0)
+    t1 = jnp.minimum(s1, z1)
+    hit = s_ok & z_ok & (t0 <= t1) & jnp.isfinite(t0) & jnp.isfinite(t1)
+    up = dz > 0  # entering through the bottom cap, leaving through the top
+    part0 = jnp.where(s0 >= z0, 0, jnp.where(up, 1, 2)).astype(jnp.int32)
+    part1 = jnp.where(s1 <= z1, 0, jnp.where(up, 2, 1)).astype(jnp.int32)
+    return jnp.where(hit, t0, INF), jnp.where(hit, t1, INF), part0, part1
 
 
 def cylinder_normal(p, s: Cylinders, idx, part):
@@ -219,6 +222,13 @@ def layout(structure: Structure) -> Layout:
     )
 
 
+def lookup(table: np.ndarray, idx, fill):
+    """table[idx] for a static per-slot table, `fill` where the table is empty."""
+    if len(table) == 0:
+        return jnp.full(jnp.shape(idx), fill, jnp.asarray(table).dtype)
+    return jnp.asarray(table)[jnp.clip(idx, 0, len(table) - 1)]
+
+
 def all_hits(scene: Scene, o, d):
     """(t0, t1, part0, part1) of the line with every shape slot, each (S,)."""
     parts = []
@@ -260,13 +270,13 @@ def nearest_hit(scene: Scene, o, d, last_slot, last_inward, *, lights=True, excl
     lay = layout(scene.structure)
     S = lay.n_slots
     t0, t1, p0, p1 = all_hits(scene, o, d)
-    slots = jnp.arange(S)
-    is_last = slots == last_slot
+    slots = jnp.arange(S, dtype=jnp.int32)
+    is_last = slots == jnp.asarray(last_slot, jnp.int32)
     t, part = first_positive(t0, t1, p0, p1, skip_near=is_last, skip_all=is_last & ~last_inward)
     if lights and scene.sphere_lights.radius.shape[0]:
         lt0, lt1, lp0, lp1 = sphere_hits(o, d, scene.sphere_lights)
         lt, lpart = first_positive(lt0, lt1, lp0, lp1)
-        lt = jnp.where(jnp.arange(lt.shape[0]) == exclude_light, INF, lt)
+        lt = jnp.where(jnp.arange(lt.shape[0], dtype=jnp.int32) == jnp.asarray(exclude_light, jnp.int32), INF, lt)
         t = jnp.concatenate([t, lt])
         part = jnp.concatenate([part, lpart])
     if t.shape[0] == 0:
@@ -280,8 +290,8 @@ def nearest_hit(scene: Scene, o, d, last_slot, last_inward, *, lights=True, excl
 def slot_normal(scene: Scene, p, slot, part):
     """Outward unit normal of shape `slot` at point p on its surface."""
     lay = layout(scene.structure)
-    kind = jnp.asarray(lay.kind)[jnp.clip(slot, 0, max(lay.n_slots - 1, 0))]
-    kidx = jnp.asarray(lay.kind_index)[jnp.clip(slot, 0, max(lay.n_slots - 1, 0))]
+    kind = lookup(lay.kind, slot, -1)
+    kidx = lookup(lay.kind_index, slot, 0)
     n = jnp.zeros_like(p)
     if lay.counts[0]:
         n = jnp.where(kind == 0, sphere_normal(p, scene.spheres, jnp.clip(kidx, 0, lay.counts[0] - 1)), n)
