@@ -29,3 +29,11 @@ from ._profile import (
     profile as profile,
     total_diffuse_reflectance as total_diffuse_reflectance,
 )
+from ._sampling import (
+    RADIUS_CDF_MAX as RADIUS_CDF_MAX,
+    max_radius as max_radius,
+    radius_cdf as radius_cdf,
+    radius_pdf as radius_pdf,
+    sample_radius as sample_radius,
+    truncated_diffuse_reflectance as truncated_diffuse_reflectance,
+)
