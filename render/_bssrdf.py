@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import dipole
 
 from . import _media
-from ._geometry import all_hits, dot, inside_media, layout, normalize, slot_normal
+from ._geometry import all_hits, dot, inside_media, layout, lookup, normalize, slot_normal
 from ._lights import n_random_lights, sample_lights, transmittance
 from ._sampling import onb, uniform
 from ._scene import Scene
@@ -49,7 +49,7 @@ _AXIS_P = (0.5, 0.25, 0.25)
 def _material(scene: Scene, slot):
     lay = layout(scene.structure)
     tr = scene.translucent
-    mi = jnp.clip(jnp.asarray(lay.mindex)[jnp.clip(slot, 0, lay.n_slots - 1)], 0, tr.ior.shape[0] - 1)
+    mi = jnp.clip(lookup(lay.mindex, slot, 0), 0, tr.ior.shape[0] - 1)
     return mi, tr.sigma_a[mi], tr.sigma_s[mi], tr.g[mi], tr.ior[mi], tr.mm_per_unit[mi]
 
 
@@ -59,7 +59,7 @@ def _outside_media(scene: Scene, p, slot):
     ins = inside_media(scene, p)
     if lay.n_media == 0:
         return ins
-    med = jnp.asarray(lay.medium)[jnp.clip(slot, 0, lay.n_slots - 1)]
+    med = lookup(lay.medium, slot, -1)
     return ins & (jnp.arange(lay.n_media) != med)
 
 

@@ -174,6 +174,20 @@ def _atomic_write(path: str, spec: oiio.ImageSpec, pixels: np.ndarray) -> None:
         raise
 
 
+def check_writable(path, *, exts: tuple[str, ...] = (".exr", ".png", ".jpg", ".jpeg")) -> None:
+    """Raise ImageError now if ``path`` could not be written later (bad extension, missing
+    or read-only directory), so a long render does not end in a failed write."""
+    path = os.fspath(path)
+    _extension(path, exts, "write")
+    directory = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(directory):
+        raise ImageError(f"{path}: cannot write image, directory {directory} does not exist")
+    if os.path.isdir(path):
+        raise ImageError(f"{path}: is a directory, expected an image file name")
+    if not os.access(directory, os.W_OK):
+        raise ImageError(f"{path}: cannot write image, directory {directory} is not writable")
+
+
 def _remove_quietly(p: str) -> None:
     try:
         os.remove(p)

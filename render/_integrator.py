@@ -39,7 +39,7 @@ import dipole
 
 from . import _media
 from ._camera import camera_ray
-from ._geometry import dot, inside_media, layout, nearest_hit, normalize, plane_uv, slot_normal
+from ._geometry import dot, inside_media, layout, lookup, nearest_hit, normalize, plane_uv, slot_normal
 from ._lights import n_random_lights, sample_lights, visible
 from ._sampling import cmj, hash3, seed_from_key, stratified, uniform
 from ._scene import Scene
@@ -91,113 +91,128 @@ def _pick(c, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
 
 
-def trace_specular(scene: Scene, table: _media.MediaTable, path: Path, seed, pid):
-    """Follow the specular chain of one camera path; return (radiance, terminal event)."""
+class Interaction(NamedTuple):
+    """What happens where a path meets the scene: emitted light, the children of the
+    path with their tree weights (reflection-like child `r`, refraction child `t`), and
+    the terminal event."""
+
+    L: jnp.ndarray  # (3,) radiance gathered so far (emitters, environment)
+    r: Path  # reflection, mirror bounce or pass-through; thr carries F_r (tree weight)
+    t: Path  # refraction at a dielectric interface; thr carries F_t
+    R: jnp.ndarray  # probability of `r` when one branch is drawn (1 where no choice)
+    branch: jnp.ndarray  # a Fresnel choice happens here (dielectric or translucent)
+    ev: Event  # the terminal event, weight = throughput on arrival
+    ev_diffuse: jnp.ndarray  # the path ends here on a diffuse surface
+    ev_translucent: jnp.ndarray  # the F_t part enters the BSSRDF here
+
+
+def _empty_event(scene: Scene) -> Event:
+    dt = scene.dtype
+    M = layout(scene.structure).n_media
+    return Event(jnp.asarray(0, jnp.int32), jnp.zeros(3, dt), jnp.zeros(3, dt), jnp.zeros(3, dt),
+                 jnp.asarray(-1, jnp.int32), jnp.zeros(3, dt), jnp.zeros((M,), bool))
+
+
+def interact(scene: Scene, table: _media.MediaTable, st: Path) -> Interaction:
+    """Intersect the path's ray and apply the surface it meets (no randomness here)."""
     lay = layout(scene.structure)
     S = lay.n_slots
-    mtype_of = jnp.asarray(lay.mtype)
-    mindex_of = jnp.asarray(lay.mindex)
-    medium_of = jnp.asarray(lay.medium)
     max_depth = scene.settings.max_depth
-    M = lay.n_media
-    dt = scene.dtype
-    ev0 = Event(jnp.asarray(0, jnp.int32), jnp.zeros(3, dt), jnp.zeros(3, dt), jnp.zeros(3, dt),
-                jnp.asarray(-1, jnp.int32), jnp.zeros(3, dt), jnp.zeros((M,), bool))
-    has_tr = scene.structure.has("translucent")
-    has_mirror = scene.structure.has("mirror")
+    hit = nearest_hit(scene, st.o, st.d, st.last, st.inward)
+    miss = hit.slot < 0
+    is_light = hit.slot >= S
+    L = st.L
+    if scene.has_environment:
+        L = L + jnp.where(st.alive & miss, st.thr * scene.environment.radiance, 0.0)
+    if scene.sphere_lights.radius.shape[0]:
+        li = jnp.clip(hit.slot - S, 0, scene.sphere_lights.radius.shape[0] - 1)
+        L = L + jnp.where(st.alive & is_light, st.thr * scene.sphere_lights.radiance[li], 0.0)
+    surf = st.alive & ~miss & ~is_light
+    s = jnp.clip(hit.slot, 0, max(S - 1, 0))
+    t = jnp.where(surf, hit.t, 0.0)
+    p = st.o + t * st.d
+    n = slot_normal(scene, p, hit.slot, hit.part)
+    _, ext = _media.current(table, st.inside)
+    thr = st.thr * jnp.exp(-ext * t)
+    mtype = lookup(lay.mtype, s, -1)
+    med = lookup(lay.medium, s, -1)
+    cos_dn = dot(st.d, n)
+    entering = cos_dn < 0
+    n_face = jnp.where(entering, n, -n)  # towards the incident side
+    iface = _media.is_interface(table, st.inside, med)
+    n1, _ = _media.current(table, st.inside)
+    ins2 = _media.toggled(st.inside, med)
+    n2, _ = _media.current(table, ins2)
+    R, cos_t, _ = dipole.fresnel_dielectric(jnp.abs(cos_dn), n2 / n1)
+    refl = _reflect(st.d, n)
+    refr = _refract(st.d, n_face, n1 / n2, jnp.abs(cos_dn), cos_t)
+    can_scatter = st.depth < max_depth
+    passthrough = surf & (med >= 0) & ~iface
+    is_diel = surf & ~passthrough & ((mtype == 2) | ((mtype == 3) & ~entering))
+    is_tr = surf & ~passthrough & (mtype == 3) & entering
+    is_mirror = surf & (mtype == 1)
+    is_diff = surf & (mtype == 0)
+
+    # child r: pass-through, dielectric/translucent reflection, mirror bounce
+    r_d = jnp.where(passthrough, st.d, refl)
+    r_w = jnp.where(is_diel | is_tr, R, 1.0)
+    if scene.structure.has("mirror"):
+        nm = max(scene.mirror.reflectance.shape[0], 1)
+        rho = scene.mirror.reflectance[jnp.clip(lookup(lay.mindex, s, 0), 0, nm - 1)]
+        r_w = jnp.where(is_mirror, rho, r_w * jnp.ones(3, thr.dtype))
+    scatters = is_diel | is_tr | is_mirror
+    r_alive = passthrough | (scatters & can_scatter)
+    r = Path(o=p, d=r_d, thr=thr * r_w, inside=jnp.where(passthrough, ins2, st.inside), last=hit.slot,
+             inward=dot(r_d, n) < 0, depth=st.depth + scatters, alive=r_alive, L=L)
+    # child t: refraction through a dielectric interface
+    t_alive = is_diel & can_scatter & (R < 1)
+    tt = Path(o=p, d=refr, thr=thr * (1 - R), inside=ins2, last=hit.slot, inward=dot(refr, n) < 0,
+              depth=st.depth + 1, alive=t_alive, L=jnp.zeros_like(L))
+    kind = jnp.where(mtype == 0, 1, 2).astype(jnp.int32)
+    ev = Event(kind, p, n, -st.d, hit.slot, thr, st.inside)
+    return Interaction(L, r, tt, jnp.where(is_diel | is_tr, R, 1.0), is_diel | is_tr, ev, is_diff, is_tr)
+
+
+def trace_random(scene: Scene, table: _media.MediaTable, path: Path, seed, pid):
+    """One path: a single branch drawn at every Fresnel choice. Returns (L, event)."""
     sg = jax.lax.stop_gradient
+    dt = scene.dtype
 
     def step(carry, b):
         st, ev = carry
-        hit = nearest_hit(scene, st.o, st.d, st.last, st.inward)
-        miss = hit.slot < 0
-        is_light = hit.slot >= S
-        L = st.L
-        if scene.has_environment:
-            L = L + jnp.where(st.alive & miss, st.thr * scene.environment.radiance, 0.0)
-        if scene.sphere_lights.radius.shape[0]:
-            li = jnp.clip(hit.slot - S, 0, scene.sphere_lights.radius.shape[0] - 1)
-            L = L + jnp.where(st.alive & is_light, st.thr * scene.sphere_lights.radiance[li], 0.0)
-        surf = st.alive & ~miss & ~is_light
-        s = jnp.clip(hit.slot, 0, max(S - 1, 0))
-        t = jnp.where(surf, hit.t, 0.0)
-        p = st.o + t * st.d
-        n = slot_normal(scene, p, hit.slot, hit.part)
-        _, ext = _media.current(table, st.inside)
-        thr = st.thr * jnp.exp(-ext * t)
-        mtype = mtype_of[s]
-        med = medium_of[s]
-        cos_dn = dot(st.d, n)
-        entering = cos_dn < 0
-        n_face = jnp.where(entering, n, -n)  # towards the incident side
-        c = jnp.abs(cos_dn)
-        iface = _media.is_interface(table, st.inside, med)
-        n1, _ = _media.current(table, st.inside)
-        ins2 = _media.toggled(st.inside, med)
-        n2, _ = _media.current(table, ins2)
-        R, cos_t, _ = dipole.fresnel_dielectric(c, n2 / n1)
-        refl = _reflect(st.d, n)
-        refr = _refract(st.d, n_face, n1 / n2, c, cos_t)
+        it = interact(scene, table, st)
         u = uniform(seed, pid, DIM_STEP + b, dt)
-        can_scatter = st.depth < max_depth
+        take_r = ~it.branch | (u < it.R)
+        w_r = jnp.where(it.branch, 1 / sg(jnp.where(it.R > 0, it.R, 1.0)), 1.0)
+        w_t = 1 / sg(jnp.where(it.R < 1, 1 - it.R, 1.0))
+        r = it.r._replace(thr=it.r.thr * w_r, L=it.L)
+        t = it.t._replace(thr=it.t.thr * w_t, L=it.L)
+        nxt = _pick(take_r, r, t)
+        new_ev = it.ev_diffuse | (it.ev_translucent & ~take_r)
+        ev_w = jnp.where(it.ev_translucent, it.ev.w * w_t, it.ev.w)
+        ev = _pick(new_ev, it.ev._replace(w=ev_w), ev)
+        return (nxt, ev), None
 
-        is_diel = (mtype == 2) | ((mtype == 3) & ~entering)  # translucent seen from inside
-        is_tr = (mtype == 3) & entering
-        passthrough = (med >= 0) & ~iface
-        # dielectric interface: Fresnel-chosen branch
-        choose_r = u < R
-        R_w = R / sg(jnp.where(R > 0, R, 1.0))
-        T_w = (1 - R) / sg(jnp.where(R < 1, 1 - R, 1.0))
-        d_diel = jnp.where(choose_r, refl, refr)
-        w_diel = jnp.where(choose_r, R_w, T_w)
-        ins_diel = jnp.where(choose_r, st.inside, ins2)
-        # default: pass through
-        new_d, new_thr, new_ins = st.d, thr, jnp.where(passthrough, ins2, st.inside)
-        alive = surf
-        depth = st.depth
-        scat_diel = surf & ~passthrough & is_diel
-        new_d = jnp.where(scat_diel, d_diel, new_d)
-        new_thr = jnp.where(scat_diel, thr * w_diel, new_thr)
-        new_ins = jnp.where(scat_diel, ins_diel, new_ins)
-        alive = jnp.where(scat_diel, can_scatter, alive)
-        depth = depth + scat_diel
-        if has_mirror:
-            is_mirror = surf & (mtype == 1)
-            refl_mirror = scene.mirror.reflectance[jnp.clip(mindex_of[s], 0, scene.mirror.reflectance.shape[0] - 1)]
-            new_d = jnp.where(is_mirror, refl, new_d)
-            new_thr = jnp.where(is_mirror, thr * refl_mirror, new_thr)
-            alive = jnp.where(is_mirror, can_scatter & alive, alive)
-            depth = depth + is_mirror
-        # diffuse: terminal event
-        is_diff = surf & (mtype == 0)
-        new_event = is_diff
-        ev_w = thr
-        alive = jnp.where(is_diff, False, alive)
-        if has_tr:
-            tr = surf & ~passthrough & is_tr
-            # n1 is outside, n2 the translucent index (the mask is toggled into it)
-            tr_reflect = tr & choose_r & can_scatter
-            tr_event = tr & ~choose_r
-            new_d = jnp.where(tr_reflect, refl, new_d)
-            new_thr = jnp.where(tr_reflect, thr * R_w, new_thr)
-            new_ins = jnp.where(tr, st.inside, new_ins)
-            alive = jnp.where(tr, tr_reflect, alive)
-            depth = depth + tr_reflect
-            new_event = new_event | tr_event
-            ev_w = jnp.where(tr_event, thr / sg(jnp.where(R < 1, 1 - R, 1.0)), ev_w)
-        kind = jnp.where(mtype == 0, 1, 2).astype(jnp.int32)
-        ev_new = Event(kind, p, n, -st.d, hit.slot, ev_w, st.inside)
-        ev = _pick(new_event, ev_new, ev)
-        new_inward = dot(new_d, n) < 0
-        st = Path(
-            o=jnp.where(surf, p, st.o), d=new_d, thr=new_thr, inside=new_ins,
-            last=jnp.where(surf, hit.slot, st.last), inward=jnp.where(surf, new_inward, st.inward),
-            depth=depth, alive=alive & surf, L=L,
-        )
-        return (st, ev), None
-
-    (st, ev), _ = jax.lax.scan(step, (path, ev0), jnp.arange(n_steps(scene)))
+    (st, ev), _ = jax.lax.scan(step, (path, _empty_event(scene)), jnp.arange(n_steps(scene)))
     return st.L, ev
+
+
+def trace_tree(scene: Scene, table: _media.MediaTable, path: Path):
+    """The classic ray tree: both branches at every Fresnel choice, weighted by F_r and
+    F_t (2^depth rays, no noise from the choice). Returns (L, events), the events batched
+    over every node of the tree."""
+    nodes = jax.tree_util.tree_map(lambda x: x[None], path._replace(L=jnp.zeros_like(path.L)))
+    L = jnp.zeros(3, scene.dtype)
+    events = []
+    for _ in range(n_steps(scene)):
+        it = jax.vmap(lambda st: interact(scene, table, st))(nodes)
+        L = L + jnp.sum(it.L, axis=0)  # nodes enter with L = 0: this is what they gathered
+        on = it.ev_diffuse | it.ev_translucent
+        events.append(it.ev._replace(kind=jnp.where(on, it.ev.kind, 0)))
+        zero = jnp.zeros_like(it.L)
+        nodes = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), it.r._replace(L=zero), it.t._replace(L=zero))
+    ev = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *events)
+    return L, ev
 
 
 def diffuse_albedo(scene: Scene, p, slot):
@@ -205,12 +220,12 @@ def diffuse_albedo(scene: Scene, p, slot):
     S = lay.n_slots
     s = jnp.clip(slot, 0, max(S - 1, 0))
     nd = scene.diffuse.albedo.shape[0]
-    mi = jnp.clip(jnp.asarray(lay.mindex)[s], 0, nd - 1)
+    mi = jnp.clip(lookup(lay.mindex, s, 0), 0, nd - 1)
     albedo = scene.diffuse.albedo[mi]
     if any(m.has_checker for m in scene.structure.materials if m.mtype == "diffuse"):
         size = scene.diffuse.checker_size[mi]
-        kind = jnp.asarray(lay.kind)[s]
-        kidx = jnp.asarray(lay.kind_index)[s]
+        kind = lookup(lay.kind, s, -1)
+        kidx = lookup(lay.kind_index, s, 0)
         if lay.counts[1]:
             u, v = plane_uv(p, scene.planes, jnp.clip(kidx, 0, lay.counts[1] - 1))
             parity_plane = (jnp.floor(u / size) + jnp.floor(v / size)) % 2
@@ -240,21 +255,31 @@ def shade_diffuse(scene: Scene, ev: Event, seed, pid):
     return diffuse_albedo(scene, ev.p, ev.slot) / jnp.pi * E
 
 
+def shade(scene: Scene, table, ev: Event, seed, pid):
+    """Radiance of a terminal event towards the camera, times its weight (3,)."""
+    L = jnp.zeros(3, scene.dtype)
+    if scene.structure.has("diffuse"):
+        L = L + jnp.where(ev.kind == 1, ev.w * shade_diffuse(scene, ev, seed, pid), 0.0)
+    if scene.structure.has("translucent"):
+        from ._bssrdf import shade_translucent
+
+        L = L + jnp.where(ev.kind == 2, ev.w * shade_translucent(scene, table, ev, seed, pid), 0.0)
+    return L
+
+
 def radiance(scene: Scene, table, o, d, inside0, seed, pid):
     """Radiance along one camera ray (3,)."""
     dt = scene.dtype
     path = Path(o, d, jnp.ones(3, dt), inside0, jnp.asarray(-1, jnp.int32), jnp.asarray(False),
                 jnp.asarray(0, jnp.int32), jnp.asarray(True), jnp.zeros(3, dt))
-    L, ev = trace_specular(scene, table, path, seed, pid)
-    if scene.structure.has("diffuse"):
-        Ld = shade_diffuse(scene, ev, seed, pid)
-        L = L + jnp.where(ev.kind == 1, ev.w * Ld, 0.0)
-    if scene.structure.has("translucent"):
-        from ._bssrdf import shade_translucent
-
-        Lt = shade_translucent(scene, table, ev, seed, pid)
-        L = L + jnp.where(ev.kind == 2, ev.w * Lt, 0.0)
-    return L
+    if scene.settings.branching == "tree":
+        L, evs = trace_tree(scene, table, path)
+        n = evs.kind.shape[0]
+        # each node draws its own light samples: node j uses path id pid * n + j
+        pids = pid.astype(jnp.uint32) * jnp.uint32(n) + jnp.arange(n, dtype=jnp.uint32)
+        return L + jnp.sum(jax.vmap(lambda e, q: shade(scene, table, e, seed, q))(evs, pids), axis=0)
+    L, ev = trace_random(scene, table, path, seed, pid)
+    return L + shade(scene, table, ev, seed, pid)
 
 
 def pixel_jitter(scene: Scene, seed, pix, s):
@@ -294,7 +319,8 @@ def _render_pixels(scene: Scene, seed, pixels):
 def chunk_layout(scene: Scene) -> tuple[int, int]:
     """(pixels per chunk, number of chunks) for the scene's chunk_size (camera rays)."""
     P = scene.camera.width * scene.camera.height
-    ppc = max(1, min(P, scene.settings.chunk_size // scene.settings.spp))
+    rays = scene.settings.spp * (2 ** n_steps(scene) if scene.settings.branching == "tree" else 1)
+    ppc = max(1, min(P, scene.settings.chunk_size // rays))
     return ppc, math.ceil(P / ppc)
 
 
@@ -304,8 +330,13 @@ def _progress(i, n):
     report(int(i) + 1, int(n))
 
 
+TRACES = 0  # how many times `_render` was traced (tests assert no recompilation)
+
+
 @eqx.filter_jit
 def _render(scene: Scene, key, progress: bool):
+    global TRACES
+    TRACES += 1
     seed = seed_from_key(key)
     W, H = scene.camera.width, scene.camera.height
     ppc, nchunks = chunk_layout(scene)

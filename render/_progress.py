@@ -11,6 +11,7 @@ _state = {"start": None, "enabled": False}
 def begin(enabled: bool = True) -> None:
     _state["start"] = time.perf_counter()
     _state["enabled"] = enabled
+    _state["last"] = -1e9
 
 
 def report(done: int, total: int) -> None:
@@ -20,6 +21,11 @@ def report(done: int, total: int) -> None:
         _state["start"] = time.perf_counter()
     elapsed = time.perf_counter() - _state["start"]
     remaining = elapsed / done * (total - done) if done else float("nan")
-    end = "\n" if done >= total else ""
-    sys.stderr.write(f"\r  chunk {done}/{total}  elapsed {elapsed:6.1f} s  remaining {remaining:6.1f} s{end}")
+    tty = sys.stderr.isatty()
+    if not tty and done < total and elapsed - _state.get("last", -1e9) < 5.0:
+        return  # in logs, one line every 5 s at most
+    _state["last"] = elapsed
+    end = "\n" if (done >= total or not tty) else ""
+    lead = "\r" if tty else ""
+    sys.stderr.write(f"{lead}  chunk {done}/{total}  elapsed {elapsed:6.1f} s  remaining {remaining:6.1f} s{end}")
     sys.stderr.flush()

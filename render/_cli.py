@@ -1,0 +1,126 @@
+"""The `glassmilk` command line: render, fit, bench, trace.
+
+Exit status: 0 on success, 2 on bad input (with a one-line message), 1 on an internal
+error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+
+class UsageError(ValueError):
+    """Bad command-line input that is not a scene or image problem."""
+
+
+def _add_overrides(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("render settings (override the scene's [render] table)")
+    g.add_argument("--spp", type=int, help="camera samples per pixel")
+    g.add_argument("--seed", type=int, help="random seed (same seed, same image)")
+    g.add_argument("--max-depth", type=int, help="longest chain of specular bounces")
+    g.add_argument("--light-samples", type=int, help="shadow rays per area/environment light")
+    g.add_argument("--sss-samples", type=int, help="BSSRDF probe points per translucent hit")
+    g.add_argument("--sampler", choices=("independent", "stratified", "cmj"), help="pixel sample pattern (default cmj)")
+    g.add_argument("--branching", choices=("random", "tree"), help="random Fresnel choice (default) or full ray tree")
+    g.add_argument("--chunk-size", type=int, help="camera rays per chunk (bounds memory; default 65536)")
+    g.add_argument("--float64", action="store_true", help="render in double precision")
+
+
+def _overrides(args) -> dict:
+    return dict(
+        spp=args.spp, seed=args.seed, max_depth=args.max_depth, light_samples=args.light_samples,
+        sss_samples=args.sss_samples, sampler=args.sampler, branching=args.branching, chunk_size=args.chunk_size,
+    )
+
+
+def _setup_jax(args) -> None:
+    import jax
+
+    if getattr(args, "float64", False):
+        jax.config.update("jax_enable_x64", True)
+
+
+def _load(args):
+    import jax.numpy as jnp
+
+    from ._loader import load_scene
+
+    dtype = jnp.float64 if getattr(args, "float64", False) else jnp.float32
+    return load_scene(args.scene, dtype=dtype, **_overrides(args))
+
+
+def cmd_render(args) -> int:
+    import numpy as np
+
+    from . import _progress
+    from ._image_io import check_writable, write_image
+    from ._integrator import render
+
+    _setup_jax(args)
+    scene = _load(args)
+    check_writable(args.output)
+    s = scene.settings
+    cam = scene.camera
+    if not args.quiet:
+        print(f"{args.scene}: {cam.width}x{cam.height}, spp {s.spp}, max_depth {s.max_depth}, "
+              f"light_samples {s.light_samples}, sss_samples {s.sss_samples}, sampler {s.sampler}, branching {s.branching}",
+              file=sys.stderr)
+    _progress.begin(enabled=not args.quiet)
+    t0 = time.perf_counter()
+    img = np.asarray(render(scene, progress=not args.quiet))
+    elapsed = time.perf_counter() - t0
+    if not np.all(np.isfinite(img)):
+        bad = int(np.sum(~np.isfinite(img)))
+        raise RuntimeError(f"the render produced {bad} non-finite values")
+    write_image(args.output, img, exposure=args.exposure)
+    print(f"wrote {args.output} ({cam.width}x{cam.height}) in {elapsed:.2f} s (compile included)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="glassmilk", description="Differentiable renderer and fitter for glass, water, milk and marble.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("render", help="render a scene to EXR (linear) or PNG (sRGB)",
+                       description="Render a TOML scene. The output format follows the extension: .exr writes "
+                                   "linear float32, .png/.jpg write sRGB.")
+    p.add_argument("scene", help="scene file (TOML, see docs/scenes.md)")
+    p.add_argument("-o", "--output", required=True, help="output image (.exr, .png, .jpg)")
+    p.add_argument("--exposure", type=float, default=0.0, help="exposure in stops (image x 2^exposure)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    _add_overrides(p)
+    p.set_defaults(func=cmd_render)
+
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from ._image_io import ImageError
+    from ._loader import SceneError
+
+    try:
+        return int(args.func(args) or 0)
+    except (SceneError, ImageError, UsageError) as e:
+        print(f"glassmilk {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:  # other validation errors raised by the library
+        print(f"glassmilk {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"glassmilk {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # pragma: no cover - internal errors
+        import traceback
+
+        traceback.print_exc()
+        print(f"glassmilk {args.command}: internal error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
