@@ -37,3 +37,11 @@ from ._sampling import (
     sample_radius as sample_radius,
     truncated_diffuse_reflectance as truncated_diffuse_reflectance,
 )
+from ._single import (
+    henyey_greenstein as henyey_greenstein,
+    refracted_exit_distance as refracted_exit_distance,
+    sample_henyey_greenstein as sample_henyey_greenstein,
+    sample_scatter_distance as sample_scatter_distance,
+    scatter_distance_pdf as scatter_distance_pdf,
+    single_scattering as single_scattering,
+)
