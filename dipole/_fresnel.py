@@ -157,8 +157,9 @@ def diffuse_fresnel_reflectance(
       the square-root kink at the critical angle: F_dr(eta) = 1 - (1 - E(eta)) / eta^2.
 
     F_dr(1) = 0 exactly. F_dr is continuous at eta = 1 but has a kink there (physics,
-    not numerics): F_dr(1 + d) ~ 7d/3 and F_dr(1 - d) ~ d/3. The gradient at eta = 1
-    exactly is the right-hand one (about 2); gradients are finite for all eta > 0.
+    not numerics): F_dr(1 + d) ~ 7d/3 and F_dr(1 - d) ~ d/3, i.e. one-sided slopes 7/3
+    and -1/3. At eta = 1 exactly `jax.grad` returns 2 (the TIR part's slope; a valid
+    subgradient, inside [-1/3, 7/3]); gradients are finite for all eta > 0.
 
     **Arguments:**
 

@@ -180,11 +180,12 @@ def test_single_scattering_extremes_finite(dtype):
 
 
 def test_hg_extremes_finite():
+    hg_grad = jax.jit(jax.vmap(jax.grad(dipole.henyey_greenstein, argnums=(0, 1)), in_axes=(0, None)))
     for dtype in (jnp.float32, jnp.float64):
         cos = jnp.asarray([-1.0, 0.0, 1.0], dtype)
         for g in (-0.999, 0.0, 0.999):
             v = hg(cos, jnp.asarray(g, dtype))
-            d = jax.jit(jax.vmap(jax.grad(dipole.henyey_greenstein, argnums=(0, 1)), in_axes=(0, None)))(cos, jnp.asarray(g, dtype))
+            d = hg_grad(cos, jnp.asarray(g, dtype))
             assert v.dtype == dtype and np.all(np.isfinite(v)) and np.all(v > 0)
             assert all(np.all(np.isfinite(x)) for x in d)
             xi = jnp.asarray([0.0, float(jnp.finfo(dtype).eps), 0.5, 1 - float(jnp.finfo(dtype).eps), 1.0], dtype)
