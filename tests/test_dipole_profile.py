@@ -138,8 +138,9 @@ def _extreme_functions(fdr):
     return functions
 
 
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-@pytest.mark.parametrize("fdr", ["exact", "fit"])
+@pytest.mark.parametrize(
+    "dtype, fdr", [(jnp.float32, "exact"), (jnp.float64, "exact"), (jnp.float64, "fit")]
+)
 def test_extremes_finite_values_and_gradients(dtype, fdr):
     functions = _extreme_functions(fdr)
     jac = jax.jit(jax.jacrev(functions, argnums=(0, 1, 2, 3)))

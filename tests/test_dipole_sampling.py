@@ -157,12 +157,17 @@ def test_extreme_random_numbers_and_gradients(dtype):
         ([0.01, 0.02, 0.03], [1.0, 2.0, 3.0], [0.7, 0.7, 0.7], 3.0),  # large A
     ]
 
-    def scalar(params, a, b):
+    def radius_and_density(params, a, b):
         # radius_pdf and sample_radius both go through max_radius (the truncation).
         r = dipole.sample_radius(a, b, *params)
-        return jnp.sum(r + dipole.radius_pdf(r, *params))
+        return jnp.stack([r, dipole.radius_pdf(r, *params)])
 
-    values_and_grads = jax.jit(jax.vmap(jax.value_and_grad(scalar), in_axes=(None, 0, 0)))
+    def values_and_grads(params, a, b):
+        return jax.vmap(radius_and_density, in_axes=(None, 0, 0))(params, a, b), jax.vmap(
+            jax.jacfwd(radius_and_density), in_axes=(None, 0, 0)
+        )(params, a, b)
+
+    values_and_grads = jax.jit(values_and_grads)
     for params in extremes:
         params = tuple(jnp.asarray(x, dtype) for x in params)
         r = sample(xi1, xi2, *params)
