@@ -12,6 +12,7 @@ import os
 import tomllib
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -50,73 +51,154 @@ def _fail(source: str, where: str, msg: str):
     raise SceneError(f"{prefix}{loc}{msg}")
 
 
-def _suggest(word: str, valid) -> str:
-    near = difflib.get_close_matches(word, list(valid), n=1, cutoff=0.5)
+def _suggest(word, valid) -> str:
+    near = difflib.get_close_matches(str(word), [str(v) for v in valid], n=1, cutoff=0.5)
     return f" (did you mean {near[0]!r}?)" if near else ""
 
 
-def _check_keys(table: dict, valid, source: str, where: str):
+def _show(value) -> str:
+    """A value as it would be written in TOML (true, not True; 1979-05-27, not
+    datetime.date(1979, 5, 27)), shortened when long."""
+    if isinstance(value, bool):
+        text = "true" if value else "false"
+    elif isinstance(value, str):
+        text = '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    elif isinstance(value, (int, float)):
+        text = repr(value)
+    elif isinstance(value, list):
+        text = "[" + ", ".join(_show(v) for v in value) + "]"
+    elif isinstance(value, dict):
+        text = "{" + ", ".join(f"{k} = {_show(v)}" for k, v in value.items()) + "}"
+    elif hasattr(value, "isoformat"):
+        text = value.isoformat()
+    else:
+        text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _kind_of(value) -> str:
+    """The TOML name of a value's type, for messages."""
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int):
+        return "an integer"
+    if isinstance(value, float):
+        return "a float"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list):
+        return "an array"
+    if isinstance(value, dict):
+        return "a table"
+    if hasattr(value, "isoformat"):
+        return "a date/time"
+    return type(value).__name__
+
+
+def _check_keys(table: dict, valid, source: str, where: str, what: str = "key"):
     if not isinstance(table, dict):
-        _fail(source, where, f"expected a table, got {type(table).__name__}")
+        _fail(source, where, f"expected a table, got {_kind_of(table)} ({_show(table)})")
     for key in table:
         if key not in valid:
-            _fail(source, where, f"unknown key {key!r}{_suggest(key, valid)}; valid keys: {', '.join(sorted(valid))}")
+            _fail(source, where, f"unknown {what} {key!r}{_suggest(key, valid)}; valid {what}s: {', '.join(sorted(valid))}")
 
 
 def _is_number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
+def _as_float(value) -> float:
+    """float(value), or inf for an integer too large for a float."""
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
+
+
+def _not_finite(key, value) -> str:
+    ints = value if isinstance(value, list) else [value]
+    if any(isinstance(x, int) and not math.isfinite(_as_float(x)) for x in ints):
+        return f"{key} is too large to be a number of this renderer (beyond 1.8e308), got {_show(value)}"
+    return f"{key} must be finite, got {_show(value)}"
+
+
 def _number(value, source, where, key, *, positive=False, nonneg=False, finite=True) -> float:
     if not _is_number(value):
-        _fail(source, where, f"{key} must be a number, got {value!r}")
-    v = float(value)
+        _fail(source, where, f"{key} must be a number, got {_kind_of(value)} ({_show(value)})")
+    v = _as_float(value)
     if finite and not math.isfinite(v):
-        _fail(source, where, f"{key} must be finite, got {value!r}")
+        _fail(source, where, _not_finite(key, value))
     if positive and not v > 0:
-        _fail(source, where, f"{key} must be > 0, got {value!r}")
+        _fail(source, where, f"{key} must be > 0, got {_show(value)}")
     if nonneg and not v >= 0:
-        _fail(source, where, f"{key} must be >= 0, got {value!r}")
+        _fail(source, where, f"{key} must be >= 0, got {_show(value)}")
     return v
 
 
-def _integer(value, source, where, key, *, minimum=None) -> int:
+INT64_MAX = 2**63 - 1
+INT32_MAX = 2**31 - 1
+
+
+def _integer(value, source, where, key, *, minimum=None, maximum=INT64_MAX) -> int:
     if not isinstance(value, int) or isinstance(value, bool):
-        _fail(source, where, f"{key} must be an integer, got {value!r}")
+        _fail(source, where, f"{key} must be an integer, got {_kind_of(value)} ({_show(value)})")
     if minimum is not None and value < minimum:
-        _fail(source, where, f"{key} must be >= {minimum}, got {value!r}")
+        _fail(source, where, f"{key} must be >= {minimum}, got {_show(value)}")
+    if minimum is None and value < -maximum:
+        _fail(source, where, f"{key} must be >= {-maximum}, got {_show(value)}")
+    if value > maximum:
+        _fail(source, where, f"{key} must be <= {maximum}, got {_show(value)}")
     return int(value)
 
 
 def _vec3(value, source, where, key, *, nonzero=False) -> np.ndarray:
     if not isinstance(value, list) or len(value) != 3 or not all(_is_number(x) for x in value):
-        _fail(source, where, f"{key} must be a list of 3 numbers, got {value!r}")
-    v = np.array(value, dtype=np.float64)
+        _fail(source, where, f"{key} must be a list of 3 numbers, got {_kind_of(value)} ({_show(value)})")
+    v = np.array([_as_float(x) for x in value], dtype=np.float64)
     if not np.all(np.isfinite(v)):
-        _fail(source, where, f"{key} must be finite, got {value!r}")
-    if nonzero and not np.linalg.norm(v) > 0:
+        _fail(source, where, _not_finite(key, value))
+    if nonzero and not np.any(v != 0):
         _fail(source, where, f"{key} must not be the zero vector")
     return v
 
 
+def _unit(v: np.ndarray) -> np.ndarray:
+    """v / |v| for any finite nonzero v, without overflow or underflow in |v|."""
+    w = v / np.max(np.abs(v))
+    return w / np.linalg.norm(w)
+
+
 def _rgb(value, source, where, key, *, nonneg=True) -> np.ndarray:
     if _is_number(value):
-        v = np.full(3, float(value))
+        v = np.full(3, _as_float(value))
     elif isinstance(value, list) and len(value) == 3 and all(_is_number(x) for x in value):
-        v = np.array(value, dtype=np.float64)
+        v = np.array([_as_float(x) for x in value], dtype=np.float64)
     else:
-        _fail(source, where, f"{key} must be a number or a list of 3 numbers (RGB), got {value!r}")
+        _fail(source, where, f"{key} must be a number or a list of 3 numbers (RGB), got {_kind_of(value)} ({_show(value)})")
     if not np.all(np.isfinite(v)):
-        _fail(source, where, f"{key} must be finite, got {value!r}")
+        _fail(source, where, _not_finite(key, value))
     if nonneg and np.any(v < 0):
-        _fail(source, where, f"{key} must be >= 0 in every channel, got {value!r}")
+        _fail(source, where, f"{key} must be >= 0 in every channel, got {_show(value)}")
     return v
 
 
 def _bool(value, source, where, key) -> bool:
     if not isinstance(value, bool):
-        _fail(source, where, f"{key} must be true or false, got {value!r}")
+        _fail(source, where, f"{key} must be true or false, got {_kind_of(value)} ({_show(value)})")
     return value
+
+
+def _type_name(table, valid, source, where, what):
+    """The `type` key of a light, shape or material table, checked against `valid`."""
+    if "type" not in table:
+        _fail(source, where, f"missing key 'type' (the {what} type: one of {', '.join(valid)})")
+    t = table["type"]
+    if not isinstance(t, str):
+        _fail(source, where, f"type must be a string naming the {what} type (one of {', '.join(valid)}), "
+              f"got {_kind_of(t)} ({_show(t)})")
+    if t not in valid:
+        _fail(source, where, f"unknown {what} type {t!r}{_suggest(t, valid)}; expected one of {', '.join(valid)}")
+    return t
 
 
 # ---------------------------------------------------------------------------------------
@@ -153,20 +235,31 @@ def validate_settings(settings: RenderSettings, source: str = "") -> RenderSetti
     _integer(settings.max_depth, source, where, "max_depth", minimum=0)
     _integer(settings.shadow_crossings, source, where, "shadow_crossings", minimum=0)
     _integer(settings.seed, source, where, "seed", minimum=0)
-    if settings.sampler not in SAMPLERS:
-        _fail(source, where, f"sampler must be one of {SAMPLERS}, got {settings.sampler!r}{_suggest(str(settings.sampler), SAMPLERS)}")
-    if settings.branching not in BRANCHING:
-        _fail(source, where, f"branching must be one of {BRANCHING}, got {settings.branching!r}")
+    for key, valid in (("sampler", SAMPLERS), ("branching", BRANCHING)):
+        value = getattr(settings, key)
+        if not isinstance(value, str) or value not in valid:
+            hint = _suggest(value, valid) if isinstance(value, str) else ""
+            _fail(source, where, f"{key} must be one of {', '.join(repr(v) for v in valid)}, got {_show(value)}{hint}")
     return settings
 
 
+RGB_PARAMETERS = ("sigma_a", "sigma_s", "g", "albedo", "reflectance", "absorption", "checker_albedo")
+
+
 def check_material_values(info: MaterialInfo, key: str, value, source: str = "") -> None:
-    """Value checks shared by the loader and `Scene.with_material` (skipped for tracers)."""
+    """Value checks shared by the loader and `Scene.with_material` (skipped for traced
+    values, which cannot be checked in Python)."""
+    where = f"materials.{info.name}"
+    if isinstance(value, jax.core.Tracer):
+        return
     try:
         v = np.asarray(value, dtype=np.float64)
-    except Exception:  # a tracer: cannot be checked in Python
-        return
-    where = f"materials.{info.name}"
+    except (TypeError, ValueError, OverflowError):
+        v = None
+    rgb = key in RGB_PARAMETERS
+    if v is None or v.shape not in (((), (3,)) if rgb else ((),)):
+        _fail(source, where, f"{key} must be {'a number or 3 numbers (RGB)' if rgb else 'a number'}, "
+              f"got {_show(value) if v is None else f'an array of shape {v.shape}'}")
     if not np.all(np.isfinite(v)):
         _fail(source, where, f"{key} must be finite, got {value!r}")
     if key in ("ior", "mm_per_unit") and np.any(v <= 0):
@@ -189,9 +282,11 @@ def _camera(table, source):
     look_at = _vec3(table["look_at"], source, where, "look_at")
     up = _vec3(table["up"], source, where, "up", nonzero=True)
     view = look_at - eye
-    if not np.linalg.norm(view) > 0:
+    if not np.any(view != 0):
         _fail(source, where, "eye and look_at must differ (the view direction is undefined)")
-    if np.linalg.norm(np.cross(view / np.linalg.norm(view), up / np.linalg.norm(up))) < 1e-6:
+    if not np.all(np.isfinite(view)):
+        _fail(source, where, "eye and look_at are too far apart (look_at - eye overflows)")
+    if np.linalg.norm(np.cross(_unit(view), _unit(up))) < 1e-6:
         _fail(source, where, "up must not be parallel to the view direction look_at - eye")
     fov = _number(table.get("fov", 40.0), source, where, "fov", positive=True)
     if not fov < 180:
@@ -257,13 +352,8 @@ def _translucent(name, table, source, where):
 def _material(name, table, source):
     where = f"materials.{name}"
     if not isinstance(table, dict):
-        _fail(source, where, "expected a table")
-    if "type" not in table:
-        _fail(source, where, f"missing key 'type' (one of {', '.join(MATERIAL_KEYS)})")
-    mtype = table["type"]
-    if mtype not in MATERIAL_KEYS:
-        _fail(source, where, f"unknown material type {mtype!r}{_suggest(str(mtype), MATERIAL_KEYS)}; "
-              f"expected one of {', '.join(MATERIAL_KEYS)}")
+        _fail(source, where, f"expected a table [materials.{name}], got {_kind_of(table)} ({_show(table)})")
+    mtype = _type_name(table, tuple(MATERIAL_KEYS), source, where, "material")
     _check_keys(table, ("type",) + MATERIAL_KEYS[mtype], source, where)
     has_checker, ss, preset = False, True, None
     if mtype == "diffuse":
@@ -297,9 +387,7 @@ def _light(i, table, source):
     where = f"lights[{i}]"
     if not isinstance(table, dict):
         _fail(source, where, "expected a table ([[lights]])")
-    ltype = table.get("type")
-    if ltype not in LIGHT_KEYS:
-        _fail(source, where, f"type must be one of {', '.join(LIGHT_KEYS)}, got {ltype!r}{_suggest(str(ltype), LIGHT_KEYS)}")
+    ltype = _type_name(table, tuple(LIGHT_KEYS), source, where, "light")
     _check_keys(table, ("type",) + LIGHT_KEYS[ltype], source, where)
     for key in LIGHT_KEYS[ltype]:
         if key not in table:
@@ -309,7 +397,7 @@ def _light(i, table, source):
                            intensity=_rgb(table["intensity"], source, where, "intensity"))
     if ltype == "directional":
         d = _vec3(table["direction"], source, where, "direction", nonzero=True)
-        return ltype, dict(direction=d / np.linalg.norm(d),
+        return ltype, dict(direction=_unit(d),
                            irradiance=_rgb(table["irradiance"], source, where, "irradiance"))
     if ltype == "sphere":
         return ltype, dict(center=_vec3(table["center"], source, where, "center"),
@@ -322,45 +410,61 @@ def _shape(i, table, source, materials):
     where = f"shapes[{i}]"
     if not isinstance(table, dict):
         _fail(source, where, "expected a table ([[shapes]])")
-    kind = table.get("type")
-    if kind not in SHAPE_KEYS:
-        _fail(source, where, f"type must be one of {', '.join(SHAPE_KEYS)}, got {kind!r}{_suggest(str(kind), SHAPE_KEYS)}")
+    kind = _type_name(table, tuple(SHAPE_KEYS), source, where, "shape")
     _check_keys(table, COMMON_SHAPE_KEYS + SHAPE_KEYS[kind], source, where)
     for key in SHAPE_KEYS[kind] + ("material",):
         if key not in table and key != "u_axis":
             _fail(source, where, f"missing key {key!r} for a {kind}")
     mat = table["material"]
     if not isinstance(mat, str) or mat not in materials:
-        _fail(source, where, f"unknown material {mat!r}{_suggest(str(mat), materials)}; "
+        shown = repr(mat) if isinstance(mat, str) else f"{_kind_of(mat)} ({_show(mat)})"
+        _fail(source, where, f"unknown material {shown}{_suggest(mat, materials) if isinstance(mat, str) else ''}; "
               f"defined materials: {', '.join(materials) or '(none)'}")
-    priority = _integer(table.get("priority", 0), source, where, "priority")
+    priority = _integer(table.get("priority", 0), source, where, "priority", maximum=INT32_MAX)
     if kind == "sphere":
         params = dict(center=_vec3(table["center"], source, where, "center"),
                       radius=_number(table["radius"], source, where, "radius", positive=True))
     elif kind == "plane":
         n = _vec3(table["normal"], source, where, "normal", nonzero=True)
-        n = n / np.linalg.norm(n)
+        n = _unit(n)
         if "u_axis" in table:
-            u = _vec3(table["u_axis"], source, where, "u_axis", nonzero=True)
+            u = _unit(_vec3(table["u_axis"], source, where, "u_axis", nonzero=True))
         else:
             u = np.array([0.0, 0.0, 1.0]) if abs(n[0]) > 0.999 else np.array([1.0, 0.0, 0.0])
         u = u - np.dot(u, n) * n
         if not np.linalg.norm(u) > 1e-9:
             _fail(source, where, "u_axis must not be parallel to the normal")
-        params = dict(point=_vec3(table["point"], source, where, "point"), normal=n, u_axis=u / np.linalg.norm(u))
+        params = dict(point=_vec3(table["point"], source, where, "point"), normal=n, u_axis=_unit(u))
     else:
         a = _vec3(table["axis"], source, where, "axis", nonzero=True)
-        params = dict(base=_vec3(table["base"], source, where, "base"), axis=a / np.linalg.norm(a),
+        params = dict(base=_vec3(table["base"], source, where, "base"), axis=_unit(a),
                       radius=_number(table["radius"], source, where, "radius", positive=True),
                       height=_number(table["height"], source, where, "height", positive=True))
     return kind, params, mat, priority
 
 
-def _stack(rows: list[dict], fields: dict[str, tuple[int, ...]], dtype):
+_POSITIVE_LEAVES = ("radius", "height", "checker.size", "ior", "mm_per_unit")
+
+
+def _fits(name, value, dtype, source, where) -> None:
+    """Fail unless `value` (float64) stays finite, and positive where it must be, in `dtype`."""
+    cast = np.asarray(value, np.float64).astype(dtype)
+    name = name.replace("checker_", "checker.")  # as written in the file
+    if not np.all(np.isfinite(cast)):
+        _fail(source, where, f"{name} = {_show(np.asarray(value).tolist())} does not fit in {dtype.name} "
+              f"(largest finite value {np.finfo(dtype).max:.4g})")
+    if name in _POSITIVE_LEAVES and not np.all(cast > 0):
+        _fail(source, where, f"{name} = {_show(np.asarray(value).tolist())} rounds to 0 in {dtype.name}")
+
+
+def _stack(rows: list[tuple[str, dict]], fields: dict[str, tuple[int, ...]], dtype, source):
+    """Stack the (where, params) rows of one kind into arrays of `dtype`, one per field."""
     out = {}
     for name, shape in fields.items():
         if rows:
-            arr = np.stack([np.broadcast_to(np.asarray(r[name], np.float64), shape) for r in rows])
+            for where, r in rows:
+                _fits(name, r[name], dtype, source, where)
+            arr = np.stack([np.broadcast_to(np.asarray(r[name], np.float64), shape) for _, r in rows])
         else:
             arr = np.zeros((0, *shape))
         out[name] = jnp.asarray(arr, dtype=dtype)
@@ -373,68 +477,83 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None,
     `overrides` replace keys of the [render] table (spp, max_depth, light_samples,
     sss_samples, seed, sampler, branching, chunk_size, shadow_crossings); None is ignored.
     `dtype` is the floating type of every leaf (default: float64 when jax x64 is enabled,
-    else float32).
+    else float32). Raises `SceneError` for anything that does not follow docs/scenes.md.
     """
     dtype = jnp.result_type(float) if dtype is None else dtype
+    # numbers are validated as float64 and again in `dtype`; overflow and underflow in
+    # between are caught by those checks, not by numpy warnings
+    with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
+        return _scene_from_dict(data, source, np.dtype(jax.dtypes.canonicalize_dtype(dtype)), overrides)
+
+
+def _scene_from_dict(data, source, dtype, overrides) -> Scene:
     if not isinstance(data, dict):
-        _fail(source, "", "a scene must be a table")
-    _check_keys(data, TOP_KEYS, source, "")
+        _fail(source, "", f"a scene must be a table, got {_kind_of(data)}")
+    _check_keys(data, TOP_KEYS, source, "", what="top-level table")
     if "camera" not in data:
         _fail(source, "", "missing table [camera]")
     cam = _camera(data["camera"], source)
+    for key in ("eye", "look_at", "up", "fov"):
+        _fits(key, cam[key], dtype, source, "camera")
     settings = _settings(data.get("render", {}), source, overrides)
 
     mats_in = data.get("materials", {})
     if not isinstance(mats_in, dict):
-        _fail(source, "materials", "expected tables [materials.NAME]")
+        _fail(source, "materials", f"expected tables [materials.NAME], got {_kind_of(mats_in)}")
     mat_rows: dict[str, list] = {t: [] for t in MATERIAL_KEYS}
     infos = []
     for name, table in mats_in.items():
         mtype, params, has_checker, ss, preset = _material(name, table, source)
         infos.append(MaterialInfo(name, mtype, len(mat_rows[mtype]), has_checker, ss, preset))
-        mat_rows[mtype].append(params)
+        mat_rows[mtype].append((f"materials.{name}", params))
     by_name = {m.name: m for m in infos}
 
     lights_in = data.get("lights", [])
     if not isinstance(lights_in, list):
-        _fail(source, "lights", "expected an array of tables [[lights]]")
+        _fail(source, "lights", f"expected an array of tables [[lights]], got {_kind_of(lights_in)}")
     light_rows: dict[str, list] = {t: [] for t in LIGHT_KEYS}
     for i, table in enumerate(lights_in):
         ltype, params = _light(i, table, source)
-        light_rows[ltype].append(params)
+        light_rows[ltype].append((f"lights[{i}]", params))
     if len(light_rows["environment"]) > 1:
         _fail(source, "lights", "at most one environment light is allowed")
 
     shapes_in = data.get("shapes", [])
     if not isinstance(shapes_in, list):
-        _fail(source, "shapes", "expected an array of tables [[shapes]]")
+        _fail(source, "shapes", f"expected an array of tables [[shapes]], got {_kind_of(shapes_in)}")
     shape_rows: dict[str, list] = {k: [] for k in SHAPE_KEYS}
-    shape_infos = []
+    shape_infos, in_order = [], []
     for i, table in enumerate(shapes_in):
         kind, params, mat, priority = _shape(i, table, source, by_name)
         m = by_name[mat]
-        shape_infos.append(ShapeInfo(kind, len(shape_rows[kind]), mat, m.mtype, m.index, priority))
-        shape_rows[kind].append(params)
-    _check_priorities(shape_infos, source)
+        info = ShapeInfo(kind, len(shape_rows[kind]), mat, m.mtype, m.index, priority)
+        shape_infos.append(info)
+        shape_rows[kind].append((f"shapes[{i}]", params))
+        in_order.append((f"shapes[{i}]", info, params))
+    _check_priorities(in_order, source)
 
     env = light_rows["environment"]
+
+    def stack(rows, fields):
+        return _stack(rows, fields, dtype, source)
+
     scene = Scene(
         camera=Camera(
             eye=jnp.asarray(cam["eye"], dtype), look_at=jnp.asarray(cam["look_at"], dtype),
             up=jnp.asarray(cam["up"], dtype), fov=jnp.asarray(cam["fov"], dtype),
             width=cam["width"], height=cam["height"],
         ),
-        spheres=Spheres(**_stack(shape_rows["sphere"], {"center": (3,), "radius": ()}, dtype)),
-        planes=Planes(**_stack(shape_rows["plane"], {"point": (3,), "normal": (3,), "u_axis": (3,)}, dtype)),
-        cylinders=Cylinders(**_stack(shape_rows["cylinder"], {"base": (3,), "axis": (3,), "radius": (), "height": ()}, dtype)),
-        point_lights=PointLights(**_stack(light_rows["point"], {"position": (3,), "intensity": (3,)}, dtype)),
-        directional_lights=DirectionalLights(**_stack(light_rows["directional"], {"direction": (3,), "irradiance": (3,)}, dtype)),
-        sphere_lights=SphereLights(**_stack(light_rows["sphere"], {"center": (3,), "radius": (), "radiance": (3,)}, dtype)),
-        environment=Environment(radiance=jnp.asarray(env[0]["radiance"] if env else np.zeros(3), dtype)),
-        diffuse=Diffuse(**_stack(mat_rows["diffuse"], {"albedo": (3,), "checker_albedo": (3,), "checker_size": ()}, dtype)),
-        mirror=Mirror(**_stack(mat_rows["mirror"], {"reflectance": (3,)}, dtype)),
-        dielectric=Dielectric(**_stack(mat_rows["dielectric"], {"ior": (), "absorption": (3,)}, dtype)),
-        translucent=Translucent(**_stack(mat_rows["translucent"], {"sigma_a": (3,), "sigma_s": (3,), "g": (3,), "ior": (), "mm_per_unit": ()}, dtype)),
+        spheres=Spheres(**stack(shape_rows["sphere"], {"center": (3,), "radius": ()})),
+        planes=Planes(**stack(shape_rows["plane"], {"point": (3,), "normal": (3,), "u_axis": (3,)})),
+        cylinders=Cylinders(**stack(shape_rows["cylinder"], {"base": (3,), "axis": (3,), "radius": (), "height": ()})),
+        point_lights=PointLights(**stack(light_rows["point"], {"position": (3,), "intensity": (3,)})),
+        directional_lights=DirectionalLights(**stack(light_rows["directional"], {"direction": (3,), "irradiance": (3,)})),
+        sphere_lights=SphereLights(**stack(light_rows["sphere"], {"center": (3,), "radius": (), "radiance": (3,)})),
+        environment=Environment(radiance=stack(env, {"radiance": (3,)})["radiance"][0] if env else jnp.zeros(3, dtype)),
+        diffuse=Diffuse(**stack(mat_rows["diffuse"], {"albedo": (3,), "checker_albedo": (3,), "checker_size": ()})),
+        mirror=Mirror(**stack(mat_rows["mirror"], {"reflectance": (3,)})),
+        dielectric=Dielectric(**stack(mat_rows["dielectric"], {"ior": (), "absorption": (3,)})),
+        translucent=Translucent(**stack(mat_rows["translucent"], {"sigma_a": (3,), "sigma_s": (3,), "g": (3,), "ior": (), "mm_per_unit": ()})),
         structure=Structure(tuple(shape_infos), tuple(infos)),
         settings=settings,
         has_environment=bool(env),
@@ -443,11 +562,58 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None,
     return scene
 
 
-def _check_priorities(shapes: list[ShapeInfo], source: str) -> None:
-    """Overlapping media need distinct priorities; equal priorities are allowed between
-    solids that do not overlap (which we cannot check cheaply), so only warn-free checks
-    of the declared values happen here."""
-    return None
+def _overlap(kind_a, a, kind_b, b) -> bool | None:
+    """Whether two solids share volume: True, False, or None where it is not cheap to
+    decide (non-parallel cylinders). Exact for every other pair of kinds."""
+    order = ("sphere", "plane", "cylinder")
+    if order.index(kind_a) > order.index(kind_b):
+        kind_a, a, kind_b, b = kind_b, b, kind_a, a
+    if kind_a == "sphere" and kind_b == "sphere":
+        return np.linalg.norm(a["center"] - b["center"]) < a["radius"] + b["radius"]
+    if kind_a == "sphere" and kind_b == "plane":
+        return np.dot(a["center"] - b["point"], b["normal"]) < a["radius"]
+    if kind_a == "sphere" and kind_b == "cylinder":
+        # distance from the centre to the capped cylinder solid (0 inside it)
+        rel = a["center"] - b["base"]
+        z = np.dot(rel, b["axis"])
+        rho = np.linalg.norm(rel - z * b["axis"])
+        dr, dz = max(rho - b["radius"], 0.0), max(-z, z - b["height"], 0.0)
+        return math.hypot(dr, dz) < a["radius"]
+    if kind_a == "plane" and kind_b == "plane":
+        if np.dot(a["normal"], b["normal"]) > -1 + 1e-12:
+            return True  # two half-spaces that are not opposite always meet
+        return np.dot(b["point"] - a["point"], a["normal"]) < 0
+    if kind_a == "plane" and kind_b == "cylinder":
+        # the lowest value of n . (x - point) over the cylinder
+        na = np.dot(a["normal"], b["axis"])
+        low = (np.dot(b["base"] - a["point"], a["normal"]) + min(0.0, b["height"] * na)
+               - b["radius"] * math.sqrt(max(0.0, 1 - na * na)))
+        return low < 0
+    # two cylinders: exact only when their axes are parallel
+    cross = np.cross(a["axis"], b["axis"])
+    if np.linalg.norm(cross) > 1e-9:
+        return None
+    sign = 1.0 if np.dot(a["axis"], b["axis"]) > 0 else -1.0
+    rel = b["base"] - a["base"]
+    z = np.dot(rel, a["axis"])
+    lo_b, hi_b = sorted((z, z + sign * b["height"]))
+    if not (lo_b < a["height"] and hi_b > 0):
+        return False
+    return np.linalg.norm(rel - z * a["axis"]) < a["radius"] + b["radius"]
+
+
+def _check_priorities(shapes: list[tuple[str, ShapeInfo, dict]], source: str) -> None:
+    """Media (dielectric or translucent solids) that overlap must have different
+    priorities (docs/scenes.md, "Nested media and priorities"): with equal ones the medium
+    where they overlap is undefined. Checked exactly for every pair of kinds except two
+    cylinders whose axes are not parallel, which are let through."""
+    media = [(w, info, p) for w, info, p in shapes if info.mtype in ("dielectric", "translucent")]
+    for i, (wa, a, pa) in enumerate(media):
+        for wb, b, pb in media[i + 1:]:
+            if a.priority == b.priority and _overlap(a.kind, pa, b.kind, pb):
+                _fail(source, wa, f"overlaps [{wb}] and both have priority {a.priority}; overlapping "
+                      f"media need different priorities (the higher one fills the overlap), e.g. set "
+                      f"'priority' on the inner one higher")
 
 
 def load_scene(path: str | os.PathLike, *, dtype=None, **overrides) -> Scene:
