@@ -60,7 +60,8 @@ def is_interface(table: MediaTable, inside, medium):
     """Whether the surface of medium solid `medium` is a true interface given `inside`."""
     if table.ior.shape[0] == 0:
         return jnp.ones((), bool)
-    m = jnp.arange(table.ior.shape[0])
+    medium = jnp.asarray(medium, jnp.int32)
+    m = jnp.arange(table.ior.shape[0], dtype=jnp.int32)
     others = inside & (m != medium)
     p_other = jnp.max(jnp.where(others, table.priority, _NO_PRIORITY))
     own = table.priority[jnp.clip(medium, 0, None)]
@@ -71,5 +72,5 @@ def toggled(inside, medium):
     """The inside mask after crossing the surface of `medium` (no-op for -1)."""
     if inside.shape[0] == 0:
         return inside
-    m = jnp.arange(inside.shape[0])
-    return jnp.where(m == medium, ~inside, inside)
+    m = jnp.arange(inside.shape[0], dtype=jnp.int32)
+    return jnp.where(m == jnp.asarray(medium, jnp.int32), ~inside, inside)
