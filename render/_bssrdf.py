@@ -21,7 +21,8 @@ and the light leg is attenuated over the refraction-corrected length s_i'.
 
 Irradiance at x_i is shadowed; when the object sits inside glass, shadow rays pass the
 dielectric interfaces weighted by their Fresnel transmittance (not refracted: the
-shadow ray keeps its direction), see `_lights.transmittance`.
+shadow ray keeps its direction, and every unrefracted light direction is evaluated on
+the lower-index side of its interface), see `_lights.transmittance`.
 
 Sampling uses stop-gradient coefficients for both the sample positions and their pdf
 (rule (a), formula sheet sec. 3.4), so derivatives flow through R_d, S^(1) and F_t only.
@@ -36,7 +37,7 @@ import dipole
 
 from . import _media
 from ._geometry import all_hits, dot, inside_media, layout, lookup, normalize, slot_normal
-from ._lights import n_random_lights, sample_lights, transmittance
+from ._lights import lower_side_eta, n_random_lights, sample_lights, transmittance
 from ._sampling import onb, uniform
 from ._scene import Scene
 
@@ -80,7 +81,7 @@ def irradiance_in(scene: Scene, table, x, n, slot, ior, u):
     if ls.wi.shape[0] == 0:
         return jnp.zeros(3, x.dtype)
     cos = dot(ls.wi, n[None, :])
-    ft = dipole.fresnel_transmittance(jnp.maximum(cos, 0), eta)
+    ft = dipole.fresnel_transmittance(jnp.maximum(cos, 0), lower_side_eta(eta))
     T = jax.vmap(lambda w, d, li: _light_transmittance(scene, table, x, w, d, slot, ins, li))(ls.wi, ls.dist, ls.light)
     lit = (cos > 0)[:, None]
     return jnp.sum(jnp.where(lit, ls.li * (cos * ft)[:, None] * T, 0.0), axis=0)
@@ -189,7 +190,7 @@ def single(scene: Scene, table, ev, seed, pid):
             cos_i = jnp.clip(dot(wl, n_i), 0, 1)
             ins_i = _outside_media(scene, x_i, ev.slot)
             n_out_i, _ = _media.current(table, ins_i)
-            eta_i = ior / n_out_i
+            eta_i = lower_side_eta(ior / n_out_i)  # the light leg is not refracted either
             _, cos_ti, _ = dipole.fresnel_dielectric(cos_i, eta_i)
             w_in = normalize(-wl / eta_i + (cos_i / eta_i - cos_ti) * n_i)  # refracted light, inwards
             cos_phase = dot(w_in, -w_t)

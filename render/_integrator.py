@@ -75,7 +75,9 @@ class Event(NamedTuple):
 
 
 def n_steps(scene: Scene) -> int:
-    return scene.settings.max_depth + 1 + layout(scene.structure).n_media
+    # pass-through surfaces (inside a higher-priority solid) take a step but no depth:
+    # allow two per medium solid on top of the max_depth scattering events
+    return scene.settings.max_depth + 1 + 2 * layout(scene.structure).n_media
 
 
 def _reflect(d, n):

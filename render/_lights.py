@@ -113,6 +113,14 @@ def sample_lights(scene: Scene, p, n, u, *, env: str = "cosine") -> LightSamples
                         jnp.concatenate(ids).astype(jnp.int32))
 
 
+def lower_side_eta(eta):
+    """The relative index for an unrefracted shadow ray: its angle is taken on the
+    lower-index side of the interface, where every angle has a refracted partner, so
+    the approximation never produces a spurious total internal reflection (Fresnel
+    transmittance is reciprocal: T(theta_1) = T(theta_2) for Snell-related angles)."""
+    return jnp.maximum(eta, 1 / eta)
+
+
 def visible(scene: Scene, p, wi, dist, slot, inward, light):
     """True if nothing blocks the segment from p (on shape `slot`) along wi for dist."""
     hit = nearest_hit(scene, p, wi, slot, inward, exclude_light=light)
@@ -125,7 +133,9 @@ def transmittance(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inw
     Each true dielectric interface on the way multiplies by its Fresnel transmittance
     (1 - F_r), and each medium crossed by its Beer-Lambert attenuation; any opaque or
     translucent shape, and any other sphere light, blocks. The shadow ray is not
-    refracted: the usual approximation for lighting a translucent object inside glass.
+    refracted: the usual approximation for lighting a translucent object inside glass;
+    each interface's transmittance is evaluated with the ray's angle on the interface's
+    lower-index side (`lower_side_eta`).
 
     The line is intersected once with every shape; its crossings are then visited in
     order (at most two per convex solid), so the cost is one intersection test plus a
@@ -168,7 +178,7 @@ def transmittance(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inw
         n1, _ = _media.current(table, ins)
         ins2 = _media.toggled(ins, med)
         n2, _ = _media.current(table, ins2)
-        ft = 1 - dipole.fresnel_reflectance(jnp.abs(dot(wi, nrm)), n2 / n1)
+        ft = 1 - dipole.fresnel_reflectance(jnp.abs(dot(wi, nrm)), lower_side_eta(n2 / n1))
         T_new = T * jnp.exp(-ext * seg) * jnp.where(iface, ft, 1.0)
         return (jnp.where(real, T_new, T), jnp.where(real, ins2, ins), jnp.where(real, t, t_prev)), None
 
