@@ -1,4 +1,5 @@
-"""The `glassmilk` command line: render, fit, bench, trace.
+"""The `glassmilk` command line: the forward-rendering subcommands (render, bench, trace).
+The console script itself is `fit._cli.main`, which adds `fit` on top.
 
 Exit status: 0 on success, 2 on bad input (with a one-line message), 1 on an internal
 error.
@@ -16,7 +17,7 @@ class UsageError(ValueError):
     """Bad command-line input that is not a scene or image problem."""
 
 
-def _add_overrides(p: argparse.ArgumentParser) -> None:
+def add_overrides(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("render settings (override the scene's [render] table)")
     g.add_argument("--spp", type=int, help="camera samples per pixel")
     g.add_argument("--seed", type=int, help="random seed (same seed, same image)")
@@ -80,7 +81,8 @@ def cmd_render(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
+    """The parser with the forward-rendering subcommands; `fit` adds its own (fit/_cli.py)."""
     parser = argparse.ArgumentParser(prog="glassmilk", description="Differentiable renderer and fitter for glass, water, milk and marble.")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -91,14 +93,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="output image (.exr, .png, .jpg)")
     p.add_argument("--exposure", type=float, default=0.0, help="exposure in stops (image x 2^exposure)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
-    _add_overrides(p)
+    add_overrides(p)
     p.set_defaults(func=cmd_render)
+    # further subcommands register here: module.register(sub, add_overrides)
+    return parser, sub
 
-    return parser
 
-
-def main(argv=None) -> int:
-    parser = build_parser()
+def run(parser: argparse.ArgumentParser, argv=None) -> int:
+    """Parse argv and run the chosen subcommand with the exit-status contract."""
     args = parser.parse_args(argv)
     from ._image_io import ImageError
     from ._loader import SceneError
@@ -120,6 +122,12 @@ def main(argv=None) -> int:
         traceback.print_exc()
         print(f"glassmilk {args.command}: internal error: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
+
+
+def main(argv=None) -> int:
+    """Forward rendering commands only (the `glassmilk` console script is fit._cli.main)."""
+    parser, _ = build_parser()
+    return run(parser, argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

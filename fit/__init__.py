@@ -1,0 +1,1 @@
+"""Inverse problems: fit scattering coefficients to target images with Optimistix."""
