@@ -125,7 +125,8 @@ def _probe(scene: Scene, x_o, n_o, slot, u, coeffs_sg, mm):
 
 
 def diffusion(scene: Scene, table, ev, seed, pid):
-    """F_t(x_o) / pi * integral R_d E_t dA, estimated with `sss_samples` probe points."""
+    """F_t(x_o) / pi * integral R_d E_t dA, estimated with `sss_samples` probe points;
+    also the mean transmitted irradiance E_t at the probe points (3,)."""
     dt = scene.dtype
     N = scene.settings.sss_samples
     K = n_random_lights(scene)
@@ -144,10 +145,11 @@ def diffusion(scene: Scene, table, ev, seed, pid):
         r = jnp.sqrt(dot(x_i - ev.p, x_i - ev.p)) * mm
         rd = dipole.profile(r, sa, ss, g, eta)  # 1/mm^2
         E = irradiance_in(scene, table, x_i, n_i, ev.slot, ior, uj[6:].reshape(K, 2))
-        return jnp.where(valid, rd * E / pdf, 0.0)
+        return jnp.where(valid, rd * E / pdf, 0.0), jnp.where(valid, E, 0.0), valid
 
-    est = jnp.mean(jax.vmap(one)(u), axis=0)
-    return ft_o / jnp.pi * est
+    est, E, valid = jax.vmap(one)(u)
+    n_valid = jnp.maximum(jnp.sum(valid), 1)
+    return ft_o / jnp.pi * jnp.mean(est, axis=0), jnp.sum(E, axis=0) / n_valid
 
 
 def single(scene: Scene, table, ev, seed, pid):
@@ -210,9 +212,11 @@ def single(scene: Scene, table, ev, seed, pid):
 
 
 def shade_translucent(scene: Scene, table, ev, seed, pid):
-    """Radiance leaving a translucent surface towards the camera, without the specular
+    """(diffusion, single scattering, mean irradiance at the probe points), each (3,):
+    the radiance leaving a translucent surface towards the camera without the specular
     reflection (which the path follows itself)."""
-    L = diffusion(scene, table, ev, seed, pid)
+    dd, E = diffusion(scene, table, ev, seed, pid)
+    ss = jnp.zeros_like(dd)
     if any(m.single_scattering for m in scene.structure.materials if m.mtype == "translucent"):
-        L = L + single(scene, table, ev, seed, pid)
-    return L
+        ss = single(scene, table, ev, seed, pid)
+    return dd, ss, E

@@ -28,6 +28,8 @@ def add_overrides(p: argparse.ArgumentParser) -> None:
     g.add_argument("--branching", choices=("random", "tree"), help="random Fresnel choice (default) or full ray tree")
     g.add_argument("--chunk-size", type=int, help="camera rays per chunk (bounds memory; default 65536)")
     g.add_argument("--float64", action="store_true", help="render in double precision")
+    g.add_argument("--devices", type=int, default=None,
+                   help="split the pixels over this many devices (CPU: one host device per core)")
 
 
 def _overrides(args) -> dict:
@@ -38,10 +40,18 @@ def _overrides(args) -> dict:
 
 
 def _setup_jax(args) -> None:
+    devices = getattr(args, "devices", None)
+    if devices and devices > 1:
+        # on the CPU, one host device per core: read when jax's backend starts (first use)
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_force_host_platform_device_count" not in flags:
+            os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={devices}".strip()
     import jax
 
     if getattr(args, "float64", False):
         jax.config.update("jax_enable_x64", True)
+    if devices is not None and devices > len(jax.devices()):
+        raise UsageError(f"--devices {devices}: only {len(jax.devices())} device(s) available")
 
 
 def _load(args):
@@ -53,16 +63,47 @@ def _load(args):
     return load_scene(args.scene, dtype=dtype, **_overrides(args))
 
 
+def _view_png(name: str, img):
+    """Linear values to show for a debugging view in a PNG (before sRGB encoding)."""
+    import numpy as np
+
+    from ._image_io import srgb_decode
+
+    if name == "normal":
+        return srgb_decode(np.clip((img + 1) / 2, 0, 1))
+    if name == "depth":
+        top = float(img.max()) or 1.0
+        return np.repeat(srgb_decode(np.clip(img / top, 0, 1)), 3, axis=-1)
+    if name == "shape":
+        ids = img[..., 0].round().astype(int)
+        rng = np.random.default_rng(12345)
+        palette = rng.uniform(0.15, 1.0, size=(max(int(ids.max()) + 2, 2), 3))
+        out = palette[ids + 1]
+        out[ids < 0] = 0
+        return srgb_decode(out)
+    if name == "fresnel":
+        return np.repeat(srgb_decode(np.clip(img, 0, 1)), 3, axis=-1)
+    return img
+
+
 def cmd_render(args) -> int:
     import numpy as np
 
     from . import _progress
-    from ._image_io import check_writable, write_image
-    from ._integrator import render
+    from ._image_io import check_writable, write_exr_layers, write_image
+    from ._integrator import AOVS, COMPONENTS, render
 
     _setup_jax(args)
     scene = _load(args)
     check_writable(args.output)
+    views = []
+    if args.aov:
+        views = [v.strip() for v in args.aov.split(",") if v.strip()]
+        if views == ["all"]:
+            views = list(AOVS)
+        unknown = [v for v in views if v not in AOVS]
+        if unknown:
+            raise UsageError(f"--aov: unknown view(s) {', '.join(unknown)}; choose from {', '.join(AOVS)} or 'all'")
     s = scene.settings
     cam = scene.camera
     if not args.quiet:
@@ -71,13 +112,25 @@ def cmd_render(args) -> int:
               file=sys.stderr)
     _progress.begin(enabled=not args.quiet)
     t0 = time.perf_counter()
-    img = np.asarray(render(scene, progress=not args.quiet))
+    out = render(scene, progress=not args.quiet, aovs=bool(views), devices=args.devices or 1)
+    out = {k: np.asarray(v) for k, v in out.items()} if views else {"beauty": np.asarray(out)}
+    if views:
+        out["beauty"] = sum(out[k] for k in COMPONENTS)
     elapsed = time.perf_counter() - t0
+    img = out["beauty"]
     if not np.all(np.isfinite(img)):
         bad = int(np.sum(~np.isfinite(img)))
         raise RuntimeError(f"the render produced {bad} non-finite values")
     write_image(args.output, img, exposure=args.exposure)
     print(f"wrote {args.output} ({cam.width}x{cam.height}) in {elapsed:.2f} s (compile included)")
+    if views:
+        stem = os.path.splitext(args.output)[0]
+        layers = {"beauty": img} | {v: out[v] for v in views}
+        write_exr_layers(f"{stem}_aov.exr", layers)
+        for v in views:
+            write_image(f"{stem}_{v}.png", _view_png(v, out[v]) if v in ("normal", "depth", "shape", "fresnel") else out[v],
+                        exposure=0.0 if v in ("normal", "depth", "shape", "fresnel") else args.exposure)
+        print(f"wrote {stem}_aov.exr and {len(views)} PNG views ({', '.join(views)})")
     return 0
 
 
@@ -93,9 +146,13 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
     p.add_argument("-o", "--output", required=True, help="output image (.exr, .png, .jpg)")
     p.add_argument("--exposure", type=float, default=0.0, help="exposure in stops (image x 2^exposure)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.add_argument("--aov", metavar="VIEWS",
+                   help="also write debugging views: a comma list of normal, depth, shape, fresnel, irradiance, "
+                        "diffusion, single, specular, diffuse (or 'all'), into OUT_aov.exr and OUT_<view>.png")
     add_overrides(p)
     p.set_defaults(func=cmd_render)
     # further subcommands register here: module.register(sub, add_overrides)
+    from . import _cli_trace; _cli_trace.register(sub, add_overrides)
     return parser, sub
 
 

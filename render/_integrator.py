@@ -257,20 +257,32 @@ def shade_diffuse(scene: Scene, ev: Event, seed, pid):
     return diffuse_albedo(scene, ev.p, ev.slot) / jnp.pi * E
 
 
-def shade(scene: Scene, table, ev: Event, seed, pid):
-    """Radiance of a terminal event towards the camera, times its weight (3,)."""
-    L = jnp.zeros(3, scene.dtype)
+COMPONENTS = ("specular", "diffuse", "diffusion", "single")
+"""The parts of the image that add up to it: light reaching the camera along specular
+chains from emitters and the environment; next-event estimation at diffuse surfaces;
+the dipole diffusion term; the single-scattering term."""
+AOVS = ("normal", "depth", "shape", "fresnel", "irradiance") + COMPONENTS
+
+
+def shade(scene: Scene, table, ev: Event, seed, pid) -> dict:
+    """Radiance of a terminal event towards the camera, times its weight, by component;
+    plus the irradiance arriving at the BSSRDF samples (unweighted)."""
+    z = jnp.zeros(3, scene.dtype)
+    out = {"diffuse": z, "diffusion": z, "single": z, "irradiance": z}
     if scene.structure.has("diffuse"):
-        L = L + jnp.where(ev.kind == 1, ev.w * shade_diffuse(scene, ev, seed, pid), 0.0)
+        out["diffuse"] = jnp.where(ev.kind == 1, ev.w * shade_diffuse(scene, ev, seed, pid), 0.0)
     if scene.structure.has("translucent"):
         from ._bssrdf import shade_translucent
 
-        L = L + jnp.where(ev.kind == 2, ev.w * shade_translucent(scene, table, ev, seed, pid), 0.0)
-    return L
+        dd, ss, E = shade_translucent(scene, table, ev, seed, pid)
+        on = ev.kind == 2
+        out.update(diffusion=jnp.where(on, ev.w * dd, 0.0), single=jnp.where(on, ev.w * ss, 0.0),
+                   irradiance=jnp.where(on, E, 0.0))
+    return out
 
 
-def radiance(scene: Scene, table, o, d, inside0, seed, pid):
-    """Radiance along one camera ray (3,)."""
+def radiance_components(scene: Scene, table, o, d, inside0, seed, pid) -> dict:
+    """Every component of the radiance along one camera ray, each (3,)."""
     dt = scene.dtype
     path = Path(o, d, jnp.ones(3, dt), inside0, jnp.asarray(-1, jnp.int32), jnp.asarray(False),
                 jnp.asarray(0, jnp.int32), jnp.asarray(True), jnp.zeros(3, dt))
@@ -279,9 +291,38 @@ def radiance(scene: Scene, table, o, d, inside0, seed, pid):
         n = evs.kind.shape[0]
         # each node draws its own light samples: node j uses path id pid * n + j
         pids = pid.astype(jnp.uint32) * jnp.uint32(n) + jnp.arange(n, dtype=jnp.uint32)
-        return L + jnp.sum(jax.vmap(lambda e, q: shade(scene, table, e, seed, q))(evs, pids), axis=0)
-    L, ev = trace_random(scene, table, path, seed, pid)
-    return L + shade(scene, table, ev, seed, pid)
+        parts = jax.vmap(lambda e, q: shade(scene, table, e, seed, q))(evs, pids)
+        parts = {k: jnp.sum(v, axis=0) for k, v in parts.items()}
+    else:
+        L, ev = trace_random(scene, table, path, seed, pid)
+        parts = shade(scene, table, ev, seed, pid)
+    parts["specular"] = L
+    return parts
+
+
+def radiance(scene: Scene, table, o, d, inside0, seed, pid):
+    """Radiance along one camera ray (3,)."""
+    parts = radiance_components(scene, table, o, d, inside0, seed, pid)
+    return sum(parts[k] for k in COMPONENTS)
+
+
+def first_hit_aovs(scene: Scene, table, o, d, inside0) -> dict:
+    """Geometry of the first surface the camera ray meets: outward normal, distance,
+    shape index in the scene file (-1: none) and Fresnel transmittance F_t there."""
+    lay = layout(scene.structure)
+    hit = nearest_hit(scene, o, d, jnp.asarray(-1, jnp.int32), jnp.asarray(False))
+    S = lay.n_slots
+    surf = (hit.slot >= 0) & (hit.slot < S)
+    t = jnp.where(surf, hit.t, 0.0)
+    p = o + t * d
+    n = slot_normal(scene, p, hit.slot, hit.part)
+    med = lookup(lay.medium, hit.slot, -1)
+    n1, _ = _media.current(table, inside0)
+    n2, _ = _media.current(table, _media.toggled(inside0, med))
+    ft = 1 - dipole.fresnel_reflectance(jnp.abs(dot(d, n)), n2 / n1)
+    shape = jnp.where(surf, lookup(lay.file_index, hit.slot, -1), -1)
+    return {"normal": jnp.where(surf, n, 0.0), "depth": jnp.where(surf, t, 0.0)[None],
+            "shape": shape.astype(scene.dtype)[None], "fresnel": jnp.where(surf & (med >= 0), ft, 0.0)[None]}
 
 
 def pixel_jitter(scene: Scene, seed, pix, s):
@@ -298,8 +339,8 @@ def pixel_jitter(scene: Scene, seed, pix, s):
     return u0, u1
 
 
-def _render_pixels(scene: Scene, seed, pixels):
-    """Mean radiance of each pixel index in `pixels` (P,), over spp samples."""
+def _render_pixels(scene: Scene, seed, pixels, aovs: bool):
+    """Mean radiance (or every AOV) of each pixel index in `pixels` (P,), over spp samples."""
     cam = scene.camera
     spp = scene.settings.spp
     table = _media.media_table(scene)
@@ -310,17 +351,24 @@ def _render_pixels(scene: Scene, seed, pixels):
         row = (pix // cam.width).astype(scene.dtype)
         col = (pix % cam.width).astype(scene.dtype)
         d = camera_ray(cam, row, col, jx, jy)
-        return radiance(scene, table, cam.eye, d, inside0, seed, (pix * spp + s).astype(jnp.uint32))
+        pid = (pix * spp + s).astype(jnp.uint32)
+        if not aovs:
+            return radiance(scene, table, cam.eye, d, inside0, seed, pid)
+        out = radiance_components(scene, table, cam.eye, d, inside0, seed, pid)
+        out.update(first_hit_aovs(scene, table, cam.eye, d, inside0))
+        return out
 
     def pixel(pix):
-        return jnp.mean(jax.vmap(lambda s: sample(pix, s))(jnp.arange(spp, dtype=jnp.uint32)), axis=0)
+        samples = jax.vmap(lambda s: sample(pix, s))(jnp.arange(spp, dtype=jnp.uint32))
+        return jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), samples)
 
     return jax.vmap(pixel)(pixels)
 
 
-def chunk_layout(scene: Scene) -> tuple[int, int]:
-    """(pixels per chunk, number of chunks) for the scene's chunk_size (camera rays)."""
-    P = scene.camera.width * scene.camera.height
+def chunk_layout(scene: Scene, n_devices: int = 1) -> tuple[int, int]:
+    """(pixels per chunk, number of chunks per device) for the scene's chunk_size
+    (camera rays per chunk)."""
+    P = math.ceil(scene.camera.width * scene.camera.height / n_devices)
     rays = scene.settings.spp * (2 ** n_steps(scene) if scene.settings.branching == "tree" else 1)
     ppc = max(1, min(P, scene.settings.chunk_size // rays))
     return ppc, math.ceil(P / ppc)
@@ -336,33 +384,60 @@ TRACES = 0  # how many times `_render` was traced (tests assert no recompilation
 
 
 @eqx.filter_jit
-def _render(scene: Scene, key, progress: bool):
+def _render(scene: Scene, key, progress: bool, aovs: bool, n_devices: int):
     global TRACES
     TRACES += 1
     seed = seed_from_key(key)
     W, H = scene.camera.width, scene.camera.height
-    ppc, nchunks = chunk_layout(scene)
-    pixels = jnp.arange(nchunks * ppc, dtype=jnp.uint32).reshape(nchunks, ppc)
+    ppc, nchunks = chunk_layout(scene, n_devices)
 
-    def chunk(args):
-        i, pix = args
-        out = _render_pixels(scene, seed, pix)
-        if progress:
-            jax.debug.callback(_progress, i, nchunks, ordered=False)
-        return out
+    def block(scene, seed, pixels):
+        """Render the (nchunks, ppc) pixel indices of one device, chunk by chunk."""
 
-    img = jax.lax.map(chunk, (jnp.arange(nchunks), pixels))
-    return img.reshape(-1, 3)[: W * H].reshape(H, W, 3)
+        def chunk(args):
+            i, pix = args
+            out = _render_pixels(scene, seed, pix, aovs)
+            if progress:
+                jax.debug.callback(_progress, i, nchunks, ordered=False)
+            return out
+
+        return jax.lax.map(chunk, (jnp.arange(nchunks), pixels))
+
+    pixels = jnp.arange(n_devices * nchunks * ppc, dtype=jnp.uint32).reshape(n_devices * nchunks, ppc)
+    if n_devices > 1:
+        from jax.sharding import NamedSharding, PartitionSpec as P
+
+        mesh = jax.make_mesh((n_devices,), ("pixels",), devices=jax.devices()[:n_devices],
+                             axis_types=(jax.sharding.AxisType.Auto,))
+        pixels = jax.lax.with_sharding_constraint(pixels, NamedSharding(mesh, P("pixels")))
+        out = jax.shard_map(
+            lambda sc, sd, px: block(sc, sd, px), mesh=mesh,
+            in_specs=(P(), P(), P("pixels")), out_specs=P("pixels"), check_vma=False,
+        )(scene, seed, pixels)
+    else:
+        out = block(scene, seed, pixels)
+    return jax.tree_util.tree_map(lambda x: x.reshape(-1, x.shape[-1])[: W * H].reshape(H, W, x.shape[-1]), out)
 
 
-def render(scene: Scene, key=None, *, progress: bool = False) -> jax.Array:
+def render(scene: Scene, key=None, *, progress: bool = False, aovs: bool = False, devices: int | None = 1):
     """Render `scene` to a linear RGB image of shape (height, width, 3).
 
     `key` is a `jax.random` key (default: ``jax.random.key(scene.settings.seed)``); the
     image is a deterministic function of the scene and the key. Differentiable with
     `jax.grad` and `jax.jvp` with respect to every numeric leaf of `scene`. Compiles once
     per scene structure; changing numbers does not recompile.
+
+    With ``aovs=True`` returns a dict of images instead: the components that add up to
+    the image (`COMPONENTS`: specular, diffuse, diffusion, single) and the debugging
+    views normal, depth, shape (file index of the first shape hit, -1 for none), fresnel
+    (F_t at the first hit) and irradiance (arriving at the BSSRDF samples).
+
+    ``devices``: how many of `jax.devices()` share the pixels (None: all of them). Each
+    device renders a contiguous block of pixels; the image is the same as on one device.
     """
     if key is None:
         key = jax.random.key(scene.settings.seed)
-    return _render(scene, key, progress)
+    n = len(jax.devices()) if devices is None else int(devices)
+    if not 1 <= n <= len(jax.devices()):
+        raise ValueError(f"devices must be between 1 and {len(jax.devices())}, got {devices}")
+    return _render(scene, key, progress, aovs, n)
