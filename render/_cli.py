@@ -153,6 +153,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
     p.set_defaults(func=cmd_render)
     # further subcommands register here: module.register(sub, add_overrides)
     from . import _cli_trace; _cli_trace.register(sub, add_overrides)
+    from . import _cli_bench; _cli_bench.register(sub, add_overrides)
     return parser, sub
 
 
