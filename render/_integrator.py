@@ -175,27 +175,39 @@ def interact(scene: Scene, table: _media.MediaTable, st: Path) -> Interaction:
     return Interaction(L, r, tt, jnp.where(is_diel | is_tr, R, 1.0), is_diel | is_tr, ev, is_diff, is_tr)
 
 
-def trace_random(scene: Scene, table: _media.MediaTable, path: Path, seed, pid):
-    """One path: a single branch drawn at every Fresnel choice. Returns (L, event)."""
+def _random_step(scene: Scene, table: _media.MediaTable, st: Path, ev: Event, seed, pid, b):
+    """One interaction of one path with a single branch drawn at the Fresnel choice."""
     sg = jax.lax.stop_gradient
-    dt = scene.dtype
+    it = interact(scene, table, st)
+    u = uniform(seed, pid, DIM_STEP + b, scene.dtype)
+    take_r = ~it.branch | (u < it.R)
+    w_r = jnp.where(it.branch, 1 / sg(jnp.where(it.R > 0, it.R, 1.0)), 1.0)
+    w_t = 1 / sg(jnp.where(it.R < 1, 1 - it.R, 1.0))
+    r = it.r._replace(thr=it.r.thr * w_r, L=it.L)
+    t = it.t._replace(thr=it.t.thr * w_t, L=it.L)
+    nxt = _pick(take_r, r, t)
+    new_ev = it.ev_diffuse | (it.ev_translucent & ~take_r)
+    ev_w = jnp.where(it.ev_translucent, it.ev.w * w_t, it.ev.w)
+    return nxt, _pick(new_ev, it.ev._replace(w=ev_w), ev)
+
+
+def trace_random(scene: Scene, table: _media.MediaTable, paths: Path, seed, pids):
+    """A batch of paths (leading axis R), a single branch drawn at every Fresnel choice.
+    Returns (L (R, 3), events (R,)).
+
+    The bounce loop runs over the whole batch (a wavefront): once every path of the batch
+    has ended, the remaining steps are skipped (`lax.cond` on a batch-wide flag, which
+    keeps the loop a fixed-length `scan` and so differentiable in both modes).
+    """
+    R = pids.shape[0]
+    evs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (R, *x.shape)), _empty_event(scene))
+    one = jax.vmap(lambda st, ev, pid, b: _random_step(scene, table, st, ev, seed, pid, b), in_axes=(0, 0, 0, None))
 
     def step(carry, b):
         st, ev = carry
-        it = interact(scene, table, st)
-        u = uniform(seed, pid, DIM_STEP + b, dt)
-        take_r = ~it.branch | (u < it.R)
-        w_r = jnp.where(it.branch, 1 / sg(jnp.where(it.R > 0, it.R, 1.0)), 1.0)
-        w_t = 1 / sg(jnp.where(it.R < 1, 1 - it.R, 1.0))
-        r = it.r._replace(thr=it.r.thr * w_r, L=it.L)
-        t = it.t._replace(thr=it.t.thr * w_t, L=it.L)
-        nxt = _pick(take_r, r, t)
-        new_ev = it.ev_diffuse | (it.ev_translucent & ~take_r)
-        ev_w = jnp.where(it.ev_translucent, it.ev.w * w_t, it.ev.w)
-        ev = _pick(new_ev, it.ev._replace(w=ev_w), ev)
-        return (nxt, ev), None
+        return jax.lax.cond(jnp.any(st.alive), lambda c: one(*c, pids, b), lambda c: c, (st, ev)), None
 
-    (st, ev), _ = jax.lax.scan(step, (path, _empty_event(scene)), jnp.arange(n_steps(scene)))
+    (st, ev), _ = jax.lax.scan(step, (paths, evs), jnp.arange(n_steps(scene)))
     return st.L, ev
 
 
@@ -265,34 +277,44 @@ AOVS = ("normal", "depth", "shape", "fresnel", "irradiance") + COMPONENTS
 
 
 def shade(scene: Scene, table, ev: Event, seed, pid) -> dict:
-    """Radiance of a terminal event towards the camera, times its weight, by component;
-    plus the irradiance arriving at the BSSRDF samples (unweighted)."""
-    z = jnp.zeros(3, scene.dtype)
+    """Radiance of a batch of terminal events (leading axis R) towards the camera, times
+    their weights, by component; plus the irradiance arriving at the BSSRDF samples
+    (unweighted). A term that no event of the batch needs is skipped."""
+    R = pid.shape[0]
+    z = jnp.zeros((R, 3), scene.dtype)
     out = {"diffuse": z, "diffusion": z, "single": z, "irradiance": z}
     if scene.structure.has("diffuse"):
-        out["diffuse"] = jnp.where(ev.kind == 1, ev.w * shade_diffuse(scene, ev, seed, pid), 0.0)
+        on = ev.kind == 1
+        f = jax.vmap(lambda e, q: shade_diffuse(scene, e, seed, q))
+        Ld = jax.lax.cond(jnp.any(on), lambda: f(ev, pid), lambda: z)
+        out["diffuse"] = jnp.where(on[:, None], ev.w * Ld, 0.0)
     if scene.structure.has("translucent"):
         from ._bssrdf import shade_translucent
 
-        dd, ss, E = shade_translucent(scene, table, ev, seed, pid)
         on = ev.kind == 2
-        out.update(diffusion=jnp.where(on, ev.w * dd, 0.0), single=jnp.where(on, ev.w * ss, 0.0),
-                   irradiance=jnp.where(on, E, 0.0))
+        f = jax.vmap(lambda e, q: shade_translucent(scene, table, e, seed, q))
+        dd, ss, E = jax.lax.cond(jnp.any(on), lambda: f(ev, pid), lambda: (z, z, z))
+        out.update(diffusion=jnp.where(on[:, None], ev.w * dd, 0.0), single=jnp.where(on[:, None], ev.w * ss, 0.0),
+                   irradiance=jnp.where(on[:, None], E, 0.0))
     return out
 
 
 def radiance_components(scene: Scene, table, o, d, inside0, seed, pid) -> dict:
-    """Every component of the radiance along one camera ray, each (3,)."""
+    """Every component of the radiance along a batch of camera rays d (R, 3) from o,
+    each (R, 3)."""
     dt = scene.dtype
-    path = Path(o, d, jnp.ones(3, dt), inside0, jnp.asarray(-1, jnp.int32), jnp.asarray(False),
-                jnp.asarray(0, jnp.int32), jnp.asarray(True), jnp.zeros(3, dt))
+    R = d.shape[0]
+    path = Path(jnp.broadcast_to(o, (R, 3)), d, jnp.ones((R, 3), dt), jnp.broadcast_to(inside0, (R, *inside0.shape)),
+                jnp.full((R,), -1, jnp.int32), jnp.zeros((R,), bool), jnp.zeros((R,), jnp.int32),
+                jnp.ones((R,), bool), jnp.zeros((R, 3), dt))
     if scene.settings.branching == "tree":
-        L, evs = trace_tree(scene, table, path)
-        n = evs.kind.shape[0]
+        L, evs = jax.vmap(lambda p: trace_tree(scene, table, p))(path)
+        n = evs.kind.shape[1]
         # each node draws its own light samples: node j uses path id pid * n + j
-        pids = pid.astype(jnp.uint32) * jnp.uint32(n) + jnp.arange(n, dtype=jnp.uint32)
-        parts = jax.vmap(lambda e, q: shade(scene, table, e, seed, q))(evs, pids)
-        parts = {k: jnp.sum(v, axis=0) for k, v in parts.items()}
+        pids = pid.astype(jnp.uint32)[:, None] * jnp.uint32(n) + jnp.arange(n, dtype=jnp.uint32)[None, :]
+        flat = jax.tree_util.tree_map(lambda x: x.reshape(R * n, *x.shape[2:]), evs)
+        parts = shade(scene, table, flat, seed, pids.reshape(-1))
+        parts = {k: jnp.sum(v.reshape(R, n, 3), axis=1) for k, v in parts.items()}
     else:
         L, ev = trace_random(scene, table, path, seed, pid)
         parts = shade(scene, table, ev, seed, pid)
@@ -301,7 +323,7 @@ def radiance_components(scene: Scene, table, o, d, inside0, seed, pid) -> dict:
 
 
 def radiance(scene: Scene, table, o, d, inside0, seed, pid):
-    """Radiance along one camera ray (3,)."""
+    """Radiance along a batch of camera rays (R, 3)."""
     parts = radiance_components(scene, table, o, d, inside0, seed, pid)
     return sum(parts[k] for k in COMPONENTS)
 
@@ -340,29 +362,26 @@ def pixel_jitter(scene: Scene, seed, pix, s):
 
 
 def _render_pixels(scene: Scene, seed, pixels, aovs: bool):
-    """Mean radiance (or every AOV) of each pixel index in `pixels` (P,), over spp samples."""
+    """Mean radiance (or every AOV) of each pixel index in `pixels` (P,), over spp samples.
+    The P * spp camera rays are traced as one batch."""
     cam = scene.camera
     spp = scene.settings.spp
+    P = pixels.shape[0]
     table = _media.media_table(scene)
     inside0 = inside_media(scene, cam.eye)
-
-    def sample(pix, s):
-        jx, jy = pixel_jitter(scene, seed, pix, s)
-        row = (pix // cam.width).astype(scene.dtype)
-        col = (pix % cam.width).astype(scene.dtype)
-        d = camera_ray(cam, row, col, jx, jy)
-        pid = (pix * spp + s).astype(jnp.uint32)
-        if not aovs:
-            return radiance(scene, table, cam.eye, d, inside0, seed, pid)
+    pix = jnp.repeat(pixels, spp)
+    s = jnp.tile(jnp.arange(spp, dtype=jnp.uint32), P)
+    jx, jy = jax.vmap(lambda q, k: pixel_jitter(scene, seed, q, k))(pix, s)
+    row = (pix // cam.width).astype(scene.dtype)
+    col = (pix % cam.width).astype(scene.dtype)
+    d = jax.vmap(lambda r, c, x, y: camera_ray(cam, r, c, x, y))(row, col, jx, jy)
+    pid = (pix * spp + s).astype(jnp.uint32)
+    if aovs:
         out = radiance_components(scene, table, cam.eye, d, inside0, seed, pid)
-        out.update(first_hit_aovs(scene, table, cam.eye, d, inside0))
-        return out
-
-    def pixel(pix):
-        samples = jax.vmap(lambda s: sample(pix, s))(jnp.arange(spp, dtype=jnp.uint32))
-        return jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), samples)
-
-    return jax.vmap(pixel)(pixels)
+        out.update(jax.vmap(lambda dd: first_hit_aovs(scene, table, cam.eye, dd, inside0))(d))
+    else:
+        out = radiance(scene, table, cam.eye, d, inside0, seed, pid)
+    return jax.tree_util.tree_map(lambda x: jnp.mean(x.reshape(P, spp, *x.shape[1:]), axis=1), out)
 
 
 def chunk_layout(scene: Scene, n_devices: int = 1) -> tuple[int, int]:
