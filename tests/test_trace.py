@@ -22,12 +22,9 @@ SPHERE = {
     "camera": {"eye": [0.0, 1.0, 6.0], "look_at": [0.0, 1.0, 0.0], "up": [0.0, 1.0, 0.0], "fov": 40,
                "width": 33, "height": 33},
     "render": {"max_depth": 4},
-    "lights": [{"type": "point", "position": [3.0, 6.0, 4.0], "intensity": 60.0}],
-    "materials": {"floor": {"type": "diffuse", "albedo": 0.8}, "glass": {"type": "dielectric", "ior": 1.5}},
-    "shapes": [
-        {"type": "plane", "point": [0.0, -0.01, 0.0], "normal": [0.0, 1.0, 0.0], "material": "floor"},
-        {"type": "sphere", "center": [0.0, 1.0, 0.0], "radius": 1.0, "material": "glass"},
-    ],
+    "lights": [{"type": "environment", "radiance": 1.0}],
+    "materials": {"glass": {"type": "dielectric", "ior": 1.5}},
+    "shapes": [{"type": "sphere", "center": [0.0, 1.0, 0.0], "radius": 1.0, "material": "glass"}],
 }
 
 
@@ -56,7 +53,7 @@ def test_glass_sphere_centre_pixel(sphere):
     root = segs[0]
     np.testing.assert_allclose(root.direction, [0.0, 0.0, -1.0], atol=1e-12)
     # the front surface at the analytic distance 6 - 1, at normal incidence
-    assert root.event == "interface" and root.shape == 1 and root.kind == "sphere" and root.material == "glass"
+    assert root.event == "interface" and root.shape == 0 and root.kind == "sphere" and root.material == "glass"
     np.testing.assert_allclose(root.t, 5.0, rtol=1e-12)
     np.testing.assert_allclose(root.end, [0.0, 1.0, 1.0], atol=1e-12)
     assert (root.n1, root.n2, root.entering, root.tir) == (1.0, 1.5, True, False)
@@ -75,7 +72,7 @@ def test_glass_sphere_centre_pixel(sphere):
     assert t.medium == "glass" and t.depth == 1
     np.testing.assert_allclose(t.t, 2.0, rtol=1e-12)
     np.testing.assert_allclose(t.end, [0.0, 1.0, -1.0], atol=1e-12)
-    assert (t.event, t.shape, t.n1, t.n2, t.entering, t.tir) == ("interface", 1, 1.5, 1.0, False, False)
+    assert (t.event, t.shape, t.n1, t.n2, t.entering, t.tir) == ("interface", 0, 1.5, 1.0, False, False)
     np.testing.assert_allclose(t.R, R0, rtol=1e-9)
     # the escaping reflection ends the branch; the whole tree respects max_depth
     assert kids["reflect"].event == "escape" and kids["reflect"].end is None
