@@ -86,6 +86,44 @@ def _view_png(name: str, img):
     return img
 
 
+def available_memory_bytes() -> int:
+    """MemAvailable from /proc/meminfo (Linux), else the physical memory size."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def _compile_checked(scene, **kwargs):
+    """Compile the render ahead of time and refuse it, before it runs, if XLA's memory
+    estimate for the compiled program exceeds the memory this machine has free."""
+    import equinox as eqx
+    import jax
+
+    from ._integrator import render
+
+    key = jax.random.key(scene.settings.seed)
+    fn = eqx.filter_jit(lambda sc, k: render(sc, k, **kwargs))
+    compiled = fn.lower(scene, key).compile()
+    try:
+        ma = compiled.compiled.memory_analysis()
+        need = int(ma.temp_size_in_bytes + ma.output_size_in_bytes + ma.argument_size_in_bytes)
+    except Exception:  # pragma: no cover - a backend without the analysis
+        need = 0
+    have = available_memory_bytes()
+    if need > 0.8 * have:
+        chunk = scene.settings.chunk_size
+        suggest = max(1, int(chunk * 0.4 * have / need))
+        raise UsageError(
+            f"this render needs an estimated {need / 2**30:.1f} GiB but {have / 2**30:.1f} GiB is available; "
+            f"use a smaller chunk, e.g. --chunk-size {suggest} (now {chunk})")
+    return lambda sc: compiled(sc, key)
+
+
 def cmd_render(args) -> int:
     import numpy as np
 
@@ -112,7 +150,8 @@ def cmd_render(args) -> int:
               file=sys.stderr)
     _progress.begin(enabled=not args.quiet)
     t0 = time.perf_counter()
-    out = render(scene, progress=not args.quiet, aovs=bool(views), devices=args.devices or 1)
+    compiled = _compile_checked(scene, progress=not args.quiet, aovs=bool(views), devices=args.devices or 1)
+    out = compiled(scene)
     out = {k: np.asarray(v) for k, v in out.items()} if views else {"beauty": np.asarray(out)}
     if views:
         out["beauty"] = sum(out[k] for k in COMPONENTS)

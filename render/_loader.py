@@ -206,7 +206,7 @@ TOP_KEYS = ("camera", "render", "lights", "materials", "shapes")
 CAMERA_KEYS = ("eye", "look_at", "up", "fov", "width", "height")
 RENDER_KEYS = (
     "spp", "max_depth", "light_samples", "sss_samples", "seed",
-    "sampler", "branching", "chunk_size", "shadow_crossings",
+    "sampler", "branching", "chunk_size",
 )
 LIGHT_KEYS = {
     "point": ("position", "intensity"),
@@ -233,7 +233,6 @@ def validate_settings(settings: RenderSettings, source: str = "") -> RenderSetti
     for key in ("spp", "light_samples", "sss_samples", "chunk_size"):
         _integer(getattr(settings, key), source, where, key, minimum=1)
     _integer(settings.max_depth, source, where, "max_depth", minimum=0)
-    _integer(settings.shadow_crossings, source, where, "shadow_crossings", minimum=0)
     _integer(settings.seed, source, where, "seed", minimum=0)
     for key, valid in (("sampler", SAMPLERS), ("branching", BRANCHING)):
         value = getattr(settings, key)
@@ -475,7 +474,7 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None,
     """Build a validated `Scene` from a dictionary with the layout of a scene file.
 
     `overrides` replace keys of the [render] table (spp, max_depth, light_samples,
-    sss_samples, seed, sampler, branching, chunk_size, shadow_crossings); None is ignored.
+    sss_samples, seed, sampler, branching, chunk_size); None is ignored.
     `dtype` is the floating type of every leaf (default: float64 when jax x64 is enabled,
     else float32). Raises `SceneError` for anything that does not follow docs/scenes.md.
     """

@@ -141,7 +141,6 @@ class RenderSettings:
     sampler: Literal["independent", "stratified", "cmj"] = "cmj"
     branching: Literal["random", "tree"] = "random"
     chunk_size: int = 65536  # camera rays per chunk
-    shadow_crossings: int = 8  # dielectric interfaces a translucent shadow ray may cross
 
     def replace(self, **changes) -> "RenderSettings":
         return dataclasses.replace(self, **changes)

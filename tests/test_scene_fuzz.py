@@ -134,7 +134,7 @@ VALID = {
     "fov": st.floats(1, 179), "width": st.integers(1, 64), "height": st.floats(0.01, 5),
     "spp": st.integers(1, 8), "max_depth": st.integers(0, 8), "light_samples": st.integers(1, 4),
     "sss_samples": st.integers(1, 8), "seed": st.integers(0, 2**40), "chunk_size": st.integers(1, 4096),
-    "shadow_crossings": st.integers(0, 8), "sampler": st.sampled_from(["independent", "stratified", "cmj"]),
+    "sampler": st.sampled_from(["independent", "stratified", "cmj"]),
     "branching": st.sampled_from(["random", "tree"]),
     "g": st.one_of(st.floats(-0.99, 0.99), st.lists(st.floats(-0.99, 0.99), min_size=3, max_size=3)),
     "ior": st.floats(0.5, 3.0), "radius": st.floats(0.01, 5), "mm_per_unit": st.floats(0.1, 10),

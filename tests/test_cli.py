@@ -1,0 +1,54 @@
+"""The command line: exit statuses, messages, and no half-written outputs."""
+
+import os
+
+import numpy as np
+import pytest
+
+from fit._cli import main
+from render._image_io import read_image
+
+HERE = os.path.dirname(__file__)
+GLASS = os.path.join(HERE, "..", "examples", "scenes", "glass_sphere.toml")
+
+
+def test_render_writes_png_and_exr(tmp_path, capsys):
+    for ext in ("png", "exr"):
+        out = tmp_path / f"g.{ext}"
+        assert main(["render", GLASS, "-o", str(out), "-q", "--spp", "1", "--max-depth", "2"]) == 0
+        img = read_image(str(out))
+        assert img.shape == (192, 256, 3) and np.all(np.isfinite(img)) and img.mean() > 0
+    assert "wrote" in capsys.readouterr().out
+    assert not [p for p in os.listdir(tmp_path) if ".tmp-" in p]
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["render", "missing.toml", "-o", "x.png"], "missing.toml: scene file not found"),
+    (["render", GLASS, "-o", "/nonexistent-dir/x.png"], "does not exist"),
+    (["render", GLASS, "-o", "x.tiff"], "extension"),
+    (["render", GLASS, "-o", "x.png", "--spp", "0"], "spp must be >= 1"),
+    (["render", GLASS, "-o", "x.png", "--aov", "nope"], "unknown view"),
+])
+def test_bad_input_exits_2_with_a_message(argv, needle, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+    assert not os.listdir(tmp_path)  # nothing written
+
+
+def test_render_too_big_for_memory_is_refused_with_the_estimate(tmp_path, capsys):
+    out = tmp_path / "big.png"
+    rc = main(["render", GLASS, "-o", str(out), "-q", "--spp", "65536", "--chunk-size", str(2**31 - 1)])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "GiB" in err and "--chunk-size" in err
+    assert not out.exists()
+
+
+def test_help_for_each_subcommand(capsys):
+    for cmd in ("render",):
+        with pytest.raises(SystemExit) as e:
+            main([cmd, "--help"])
+        assert e.value.code == 0
+    assert "--spp" in capsys.readouterr().out
