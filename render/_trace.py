@@ -287,8 +287,8 @@ def describe(seg: Segment, scene: Optional[Scene] = None) -> list[str]:
     head += f"  depth {seg.depth}  in {seg.medium}  weight {_fmt_rgb(seg.weight)}  throughput {_fmt_rgb(seg.throughput)}"
     if seg.end is None:
         where = f"from {_fmt_v(seg.origin)} along {_fmt_v(seg.direction)} -> escapes"
-        if scene is not None and scene.has_environment:
-            where += " (environment radiance)"
+        if scene is not None:
+            where += " (environment radiance)" if scene.has_environment else " (no environment light: black)"
         return [head, where]
     where = f"from {_fmt_v(seg.origin)} to {_fmt_v(seg.end)}  t {seg.t:.4g}"
     if not np.allclose(seg.arrival, seg.throughput):
@@ -370,8 +370,10 @@ def _sections(scene: Scene, pts: np.ndarray) -> np.ndarray:
 
 def _extent(scene: Scene, proj, pts: np.ndarray):
     """Plot limits: the tree's points, grown to hold the bounded shapes near it."""
+    view = float(np.linalg.norm(np.asarray(scene.camera.look_at, float) - np.asarray(scene.camera.eye, float)))
+    pts = np.concatenate([pts, [proj(scene.camera.look_at)]])  # a tree that escapes at once still has a scale
     lo, hi = pts.min(0), pts.max(0)
-    span = max(float(np.max(hi - lo)), 1e-6)
+    span = max(float(np.max(hi - lo)), 0.25 * view, 1e-6)
     lay = layout(scene.structure)
     boxes = []
     for slot in range(lay.n_slots):
