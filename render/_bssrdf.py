@@ -186,9 +186,16 @@ def single(scene: Scene, table, ev, seed, pid):
 
         def light(wl, dist, li, lid):
             t0, t1, p0, p1 = all_hits(scene, x, wl)
-            t_ex = jnp.where(t1[ev.slot] > 0, t1[ev.slot], 0.0)
+            # x is inside: the line leaves the solid at its first positive root (the far
+            # root of a sphere or cylinder, the only root of a half-space); a direction
+            # that never leaves a half-space gets no light
+            t0k, t1k = t0[ev.slot], t1[ev.slot]
+            use0 = t0k > 0
+            t_raw = jnp.where(use0, t0k, t1k)
+            leaves = jnp.isfinite(t_raw) & (t_raw > 0)
+            t_ex = jnp.where(leaves, t_raw, 0.0)
             x_i = x + t_ex * wl
-            n_i = slot_normal(scene, x_i, ev.slot, p1[ev.slot])
+            n_i = slot_normal(scene, x_i, ev.slot, jnp.where(use0, p0[ev.slot], p1[ev.slot]))
             cos_i = jnp.clip(dot(wl, n_i), 0, 1)
             ins_i = _outside_media(scene, x_i, ev.slot)
             n_out_i, _ = _media.current(table, ins_i)
@@ -202,7 +209,7 @@ def single(scene: Scene, table, ev, seed, pid):
             # (dw'/dw) eta_i^2 / eta_o^2 = cos_i / (cos_t_i eta_o^2).
             f = f * jnp.where(cos_ti > 0, cos_i / jnp.where(cos_ti > 0, cos_ti, 1.0), 0.0) / (eta * eta)
             T = _light_transmittance(scene, table, x_i, wl, dist - t_ex, ev.slot, ins_i, lid)
-            return jnp.where(cos_i > 0, f * li * T, 0.0)
+            return jnp.where(leaves & (cos_i > 0), f * li * T, 0.0)
 
         L = jnp.sum(jax.vmap(light)(ls.wi, ls.dist, ls.li, ls.light), axis=0)
         return jnp.where(inside, L / pdf_s, 0.0)

@@ -530,6 +530,7 @@ def _scene_from_dict(data, source, dtype, overrides) -> Scene:
         shape_rows[kind].append((f"shapes[{i}]", params))
         in_order.append((f"shapes[{i}]", info, params))
     _check_priorities(in_order, source)
+    _warn_thin(in_order, {m.name: (m, params) for m, (_, params) in zip(infos, _rows_by_info(infos, mat_rows))}, source)
 
     env = light_rows["environment"]
 
@@ -599,6 +600,45 @@ def _overlap(kind_a, a, kind_b, b) -> bool | None:
     if not (lo_b < a["height"] and hi_b > 0):
         return False
     return np.linalg.norm(rel - z * a["axis"]) < a["radius"] + b["radius"]
+
+
+class DipoleValidityWarning(UserWarning):
+    """A translucent object outside the dipole's range of validity."""
+
+
+_WARNED: set = set()
+
+
+def _rows_by_info(infos, mat_rows):
+    return [mat_rows[m.mtype][m.index] for m in infos]
+
+
+def _warn_thin(shapes, materials, source: str) -> None:
+    """Warn once per material and file when a translucent solid is optically thin:
+    smallest extent x sigma_t' < 1 in some channel (the dipole assumes a semi-infinite
+    medium many transport mean free paths deep; it overestimates light there)."""
+    import warnings
+
+    for where, info, params in shapes:
+        if info.mtype != "translucent":
+            continue
+        m, mp = materials[info.material]
+        if info.kind == "sphere":
+            size = float(params["radius"])
+        elif info.kind == "cylinder":
+            size = min(float(params["radius"]), float(params["height"]) / 2)
+        else:
+            continue  # a half-space is never thin
+        sa = np.asarray(mp["sigma_a"], float)
+        ssp = np.asarray(mp["sigma_s"], float) * (1 - np.asarray(mp["g"], float))
+        depth = size * float(mp["mm_per_unit"]) * float(np.min(sa + ssp))
+        key = (source, info.material)
+        if depth < 1 and key not in _WARNED:
+            _WARNED.add(key)
+            warnings.warn(
+                f"{source}: [{where}] material {info.material!r} is optically thin here "
+                f"(size x sigma_t' = {depth:.3g} < 1): the dipole assumes a semi-infinite medium and "
+                f"is not valid; expect too much light", DipoleValidityWarning, stacklevel=3)
 
 
 def _check_priorities(shapes: list[tuple[str, ShapeInfo, dict]], source: str) -> None:
