@@ -7,7 +7,7 @@ Scene: examples/scenes/glass.toml.
     python examples/glass.py --quick    # seconds
 """
 
-from _common import example, script_main
+from _example_common import example, script_main
 
 
 def main(argv=None):

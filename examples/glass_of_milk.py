@@ -6,7 +6,7 @@ cracked). Scene: examples/scenes/glass_of_milk.toml.
     python examples/glass_of_milk.py --quick    # seconds
 """
 
-from _common import example, script_main
+from _example_common import example, script_main
 
 
 def main(argv=None):

@@ -6,7 +6,7 @@ and no two surfaces coincide. Scene: examples/scenes/glass_of_water.toml.
     python examples/glass_of_water.py --quick    # seconds
 """
 
-from _common import example, script_main
+from _example_common import example, script_main
 
 
 def main(argv=None):

@@ -6,7 +6,7 @@ Scene: examples/scenes/marble_cylinder.toml.
     python examples/marble_cylinder.py --quick    # seconds
 """
 
-from _common import example, script_main
+from _example_common import example, script_main
 
 
 def main(argv=None):

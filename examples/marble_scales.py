@@ -6,7 +6,7 @@ Scene: examples/scenes/marble_scales.toml.
     python examples/marble_scales.py --quick    # seconds
 """
 
-from _common import example, script_main
+from _example_common import example, script_main
 
 
 def main(argv=None):

@@ -5,7 +5,7 @@ cracks. Scene: examples/scenes/milk_in_glass_cup.toml.
     python examples/milk_in_glass_cup.py --quick    # seconds
 """
 
-from _common import example, script_main
+from _example_common import example, script_main
 
 
 def main(argv=None):

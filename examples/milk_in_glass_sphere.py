@@ -6,7 +6,7 @@ Scene: examples/scenes/milk_in_glass_sphere.toml.
     python examples/milk_in_glass_sphere.py --quick    # seconds
 """
 
-from _common import example, script_main
+from _example_common import example, script_main
 
 
 def main(argv=None):

@@ -6,7 +6,7 @@ Scene: examples/scenes/skim_vs_whole.toml.
     python examples/skim_vs_whole.py --quick    # seconds
 """
 
-from _common import example, script_main
+from _example_common import example, script_main
 
 
 def main(argv=None):

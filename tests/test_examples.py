@@ -16,7 +16,7 @@ EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
 NAMES = ("glass", "glass_of_water", "skim_vs_whole", "marble_scales", "milk_in_glass_sphere",
          "milk_in_glass_cup", "glass_of_milk", "marble_cylinder")
 if EXAMPLES not in sys.path:
-    sys.path.insert(0, EXAMPLES)  # the scripts import their helper `_common`
+    sys.path.insert(0, EXAMPLES)  # the scripts import their helper `_example_common`
 
 
 def load_example(name):
@@ -42,7 +42,7 @@ def test_example_quick(name, tmp_path, capsys):
 
 def test_example_options(tmp_path, capsys):
     """--spp and --seed reach the scene; the default output folder is examples/out/."""
-    import _common
+    import _example_common as _common
 
     args = _common.parser("x").parse_args(["--quick", "--spp", "3", "--seed", "5"])
     scene = _common.load("glass.toml", args)
