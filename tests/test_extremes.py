@@ -88,15 +88,20 @@ def _slab(sigma_a, sigma_s, *, dtype=jnp.float64, radius=None):
                   size=4, spp=1, sss_samples=4)
 
 
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-@pytest.mark.parametrize("sigma_a, sigma_s, radius", [
+F64 = pytest.mark.slow  # every case runs in float32; float64 repeats of the cheap limits are slow-marked
+CASES = [
     (1e-7, 1.0, None),      # reduced albedo 1 - 1e-7
     (1.0, 1e-3, None),      # reduced albedo 1e-3
     (0.0, 1.0, None),       # no absorption at all
     (1e3, 1e5, None),       # optically thick: sigma_t x size = 1e5 below
     (0.01, 0.05, 0.1),      # optically thin sphere: sigma_t x size << 1 (warned)
     (0.01, 1e5, 1.0),       # optically thick sphere
-])
+]
+
+
+@pytest.mark.parametrize("dtype, sigma_a, sigma_s, radius",
+                         [(jnp.float32, *c) for c in CASES]
+                         + [pytest.param(jnp.float64, *c, marks=() if i in (0, 4) else F64) for i, c in enumerate(CASES)])
 def test_translucent_extremes_finite_values_and_gradients(dtype, sigma_a, sigma_s, radius):
     s = _slab(sigma_a, sigma_s, dtype=dtype, radius=radius)
 

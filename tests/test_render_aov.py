@@ -17,8 +17,10 @@ HERE = os.path.dirname(__file__)
 SCENES = os.path.join(HERE, "..", "examples", "scenes")
 
 
-@pytest.mark.parametrize("name", ["glass_sphere", "milk_in_glass_sphere"])
-@pytest.mark.parametrize("branching", ["random", "tree"])
+@pytest.mark.parametrize("name, branching", [
+    ("glass_sphere", "random"), ("glass_sphere", "tree"), ("milk_in_glass_sphere", "random"),
+    pytest.param("milk_in_glass_sphere", "tree", marks=pytest.mark.slow),
+])
 def test_components_add_up_to_the_image(name, branching):
     scene = render.load_scene(os.path.join(SCENES, name + ".toml"), spp=2, sss_samples=2, light_samples=1,
                               branching=branching, max_depth=3, dtype=jnp.float32)
