@@ -2,14 +2,100 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
+import time
 
-from render._cli import build_parser, run
+from render._cli import add_overrides, build_parser, run
+
+
+def register(sub, add_overrides) -> None:
+    """Add ``glassmilk fit`` to the subcommand parsers."""
+    p = sub.add_parser(
+        "fit", help="fit sigma_a, sigma_s of translucent materials to target images",
+        description="Fit the absorption and scattering coefficients (sigma_a, sigma_s per RGB channel, 1/mm) of "
+                    "translucent materials so that renders of SCENE match the target images, by least squares "
+                    "(Levenberg-Marquardt by default) on a deterministic render (fixed seed). Prints the fitted "
+                    "coefficients with standard errors and writes them as [materials.NAME] tables.")
+    p.add_argument("scene", help="scene file (TOML); its camera must match the targets' size")
+    p.add_argument("--target", action="append", required=True, metavar="IMG",
+                   help="target image (EXR linear, PNG/JPEG sRGB); repeat for several images of the scene")
+    p.add_argument("--material", action="append", required=True, metavar="NAME",
+                   help="translucent material to fit; repeat for several")
+    p.add_argument("--mask", metavar="IMG", help="mask image (non-zero = use the pixel), applied to every target")
+    p.add_argument("--solver", choices=("lm", "gn", "bfgs"), default="lm",
+                   help="lm: Levenberg-Marquardt (default); gn: Gauss-Newton; bfgs: BFGS on a scalar (robust) loss")
+    p.add_argument("--loss", choices=("l2", "huber", "cauchy"), default=None,
+                   help="loss for --solver bfgs (default l2; huber and cauchy need bfgs)")
+    p.add_argument("--loss-scale", type=float, default=0.1, help="scale of the robust loss, relative units (default 0.1)")
+    p.add_argument("--exposure", action="store_true", help="also fit one exposure scale per target")
+    p.add_argument("--init", metavar="PRESET", help="start every fitted material from this preset (default: the scene's values)")
+    p.add_argument("--schedule", metavar="K[:SPP[:SSS[:STEPS]]],...",
+                   help="coarse-to-fine stages, e.g. 4:32,1 (1/4 resolution at 32 spp, then full resolution)")
+    p.add_argument("--max-steps", type=int, default=100, help="solver steps per stage (default 100)")
+    p.add_argument("--rtol", type=float, default=1e-5, help="relative tolerance (default 1e-5)")
+    p.add_argument("--atol", type=float, default=1e-6, help="absolute tolerance (default 1e-6)")
+    p.add_argument("-o", "--output", required=True, help="fitted materials as TOML ([materials.NAME] tables)")
+    p.add_argument("--report", metavar="DIR", help="write side_by_side.png, loss.png, summary.json/.txt, fit_T.exr here")
+    p.add_argument("-q", "--quiet", action="store_true", help="no per-step progress")
+    add_overrides(p)
+    p.set_defaults(func=cmd_fit)
+
+
+def cmd_fit(args) -> int:
+    import os
+
+    from render._cli import UsageError, _load, _setup_jax
+
+    from ._report import write_report
+    from ._solve import Stage, fit_materials
+    from ._toml import write_fitted_toml
+
+    if not args.output.lower().endswith(".toml"):
+        raise UsageError(f"-o {args.output}: the fitted materials are written as TOML; use a .toml file name")
+    out_dir = os.path.dirname(os.path.abspath(args.output))
+    if not os.path.isdir(out_dir):
+        raise UsageError(f"-o {args.output}: directory {out_dir} does not exist")
+    if args.max_steps < 1:
+        raise UsageError(f"--max-steps must be >= 1, got {args.max_steps}")
+    loss = args.loss or "l2"
+    if loss != "l2" and args.solver != "bfgs":
+        raise UsageError(f"--loss {loss} needs --solver bfgs")
+    schedule = [Stage.parse(s.strip()) for s in args.schedule.split(",")] if args.schedule else None
+    _setup_jax(args)
+    scene = _load(args)
+
+    def progress(step, trial, accepted):
+        if not args.quiet:
+            print(f"  step {step:3d}: loss {trial:.6g} (trial), {accepted:.6g} (last accepted)", file=sys.stderr)
+
+    if not args.quiet:
+        print(f"fitting {', '.join(args.material)} of {args.scene} to {len(args.target)} target(s) with {args.solver}",
+              file=sys.stderr)
+    t0 = time.perf_counter()
+    res = fit_materials(scene, args.target, args.material, mask=args.mask, fit_exposure=args.exposure,
+                        solver=args.solver, loss=loss, loss_scale=args.loss_scale, init=args.init,
+                        schedule=schedule, max_steps=args.max_steps, rtol=args.rtol, atol=args.atol,
+                        progress=progress)
+    elapsed = time.perf_counter() - t0
+    print(res.summary())
+    write_fitted_toml(args.output, res, source=args.scene)
+    print(f"wrote {args.output}")
+    if args.report:
+        inputs = dict(scene=args.scene, targets=args.target, materials=args.material, mask=args.mask,
+                      solver=args.solver, loss=loss, exposure=args.exposure, init=args.init, schedule=args.schedule,
+                      spp=scene.settings.spp, sss_samples=scene.settings.sss_samples, seed=scene.settings.seed)
+        for p in write_report(args.report, res, inputs=inputs):
+            print(f"wrote {p}")
+    print(f"fit took {elapsed:.1f} s")
+    if not res.success:
+        print(f"glassmilk fit: warning: the solver did not converge: {res.result}", file=sys.stderr)
+    return 0
 
 
 def main(argv=None) -> int:
     parser, sub = build_parser()
-    # the fit subcommand registers here
+    register(sub, add_overrides)
     return run(parser, argv)
 
 

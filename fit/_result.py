@@ -1,0 +1,160 @@
+"""What a fit returns: fitted coefficients with standard errors, the loss history, the
+solver's verdict and the final renders."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class MaterialFit:
+    """The fitted coefficients of one translucent material.
+
+    `sigma_a`, `sigma_s` (unreduced) and their standard errors `sigma_a_err`,
+    `sigma_s_err` are RGB arrays in 1/mm. `g`, `ior`, `mm_per_unit` and
+    `single_scattering` are the scene's (not fitted)."""
+
+    name: str
+    sigma_a: np.ndarray
+    sigma_s: np.ndarray
+    sigma_a_err: np.ndarray
+    sigma_s_err: np.ndarray
+    g: np.ndarray
+    ior: float
+    mm_per_unit: float
+    single_scattering: bool
+
+    @property
+    def sigma_s_prime(self) -> np.ndarray:
+        """Reduced scattering coefficient sigma_s (1 - g) [1/mm]."""
+        return self.sigma_s * (1 - self.g)
+
+    @property
+    def sigma_s_prime_err(self) -> np.ndarray:
+        return self.sigma_s_err * (1 - self.g)
+
+    def as_dict(self) -> dict[str, Any]:
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["sigma_s_prime"] = self.sigma_s_prime
+        out["sigma_s_prime_err"] = self.sigma_s_prime_err
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in out.items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class StageInfo:
+    """One stage of the schedule as run: resolution, sample counts, steps, verdict, time."""
+
+    downsample: int
+    width: int
+    height: int
+    spp: int
+    sss_samples: int
+    num_steps: int
+    result: str
+    success: bool
+    loss: float
+    time_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    """The outcome of `fit.fit_materials`.
+
+    - `materials`: name -> `MaterialFit` (fitted sigma_a, sigma_s with standard errors).
+    - `exposure`, `exposure_err`: fitted exposure scale per target (None unless fitted).
+    - `loss_history`: the loss (0.5 * sum of squared relative residuals; the robust loss
+      for BFGS) at the start and after every solver step, all stages in order;
+      `history_stage`: the stage of each entry.
+    - `trial_losses`: the loss at every point a step evaluated (including rejected
+      trial points of Levenberg-Marquardt's trust region).
+    - `success`, `result` (the optimistix RESULTS message of the last stage, "" on
+      success), `num_steps` (total solver steps), `stages` (`StageInfo` per stage).
+    - `covariance`: covariance of the log-parameters (P, P), `param_names` their names;
+      from the Gauss-Newton Hessian at the solution, (J^T J)^-1 s^2 with
+      s^2 = sum r^2 / (n - P) over the n used residuals.
+    - `images`: the final model image of every target (H, W, 3), linear; `targets`,
+      `masks`: what was fitted (at the last stage's resolution).
+    - `rel_rmse`: relative RMSE of the fit per target over its mask,
+      sqrt(mean((fit - target)^2)) / mean(target).
+    - `time_s`: wall time of the whole fit (compilation included); `step_time_s`: the
+      median time of one solver step of the last stage.
+    - `scene`: the (first) scene with the fitted coefficients in it.
+    """
+
+    materials: dict[str, MaterialFit]
+    exposure: np.ndarray | None
+    exposure_err: np.ndarray | None
+    loss_history: np.ndarray
+    history_stage: np.ndarray
+    trial_losses: np.ndarray
+    success: bool
+    result: str
+    num_steps: int
+    stages: tuple[StageInfo, ...]
+    covariance: np.ndarray
+    param_names: tuple[str, ...]
+    images: tuple[np.ndarray, ...]
+    targets: tuple[np.ndarray, ...]
+    masks: tuple[np.ndarray, ...]
+    rel_rmse: np.ndarray
+    time_s: float
+    step_time_s: float
+    solver: str
+    loss: str
+    scene: Any = dataclasses.field(repr=False, default=None)
+
+    @property
+    def correlation(self) -> np.ndarray:
+        """Correlation matrix of the log-parameters."""
+        d = np.sqrt(np.maximum(np.diag(self.covariance), 0))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return self.covariance / np.outer(d, d)
+
+    def summary(self) -> str:
+        """A plain-text table of the fitted coefficients with standard errors."""
+        lines = []
+        for m in self.materials.values():
+            lines.append(f"[materials.{m.name}]  (1/mm, value +- standard error; g = {_fmt3(m.g, '.3g')}, ior = {m.ior:.4g})")
+            for key in ("sigma_a", "sigma_s", "sigma_s_prime"):
+                val, err = getattr(m, key), getattr(m, key + "_err")
+                cells = "  ".join(f"{v:.5g} +- {e:.2g}" for v, e in zip(val, err))
+                lines.append(f"  {key:<14} R G B: {cells}")
+        if self.exposure is not None:
+            cells = "  ".join(f"{v:.5g} +- {e:.2g}" for v, e in zip(self.exposure, self.exposure_err))
+            lines.append(f"exposure per target: {cells}")
+        verdict = "converged" if self.success else f"NOT converged: {self.result}"
+        lines.append(f"solver {self.solver} ({self.loss} loss): {verdict} after {self.num_steps} steps; "
+                     f"loss {self.loss_history[0]:.4g} -> {self.loss_history[-1]:.4g}; "
+                     f"relative RMSE {', '.join(f'{r:.4f}' for r in self.rel_rmse)}")
+        lines.append(f"time {self.time_s:.1f} s (compilation included), {self.step_time_s:.3f} s per step")
+        return "\n".join(lines)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready numbers (no images)."""
+        return {
+            "materials": {k: m.as_dict() for k, m in self.materials.items()},
+            "exposure": None if self.exposure is None else self.exposure.tolist(),
+            "exposure_err": None if self.exposure_err is None else self.exposure_err.tolist(),
+            "success": self.success,
+            "result": self.result,
+            "num_steps": self.num_steps,
+            "solver": self.solver,
+            "loss": self.loss,
+            "loss_history": self.loss_history.tolist(),
+            "history_stage": self.history_stage.tolist(),
+            "trial_losses": self.trial_losses.tolist(),
+            "stages": [dataclasses.asdict(s) for s in self.stages],
+            "param_names": list(self.param_names),
+            "covariance": self.covariance.tolist(),
+            "rel_rmse": self.rel_rmse.tolist(),
+            "time_s": self.time_s,
+            "step_time_s": self.step_time_s,
+        }
+
+
+def _fmt3(v, spec) -> str:
+    v = np.asarray(v)
+    return f"{float(v[0]):{spec}}" if np.all(v == v[0]) else "[" + ", ".join(f"{float(x):{spec}}" for x in v) + "]"

@@ -1,0 +1,382 @@
+"""`fit_materials`: least-squares fitting of sigma_a, sigma_s to target images with
+Optimistix, with standard errors, a loss history and an optional coarse-to-fine schedule.
+
+Solvers (``solver=``):
+
+- ``"lm"``: `optimistix.LevenbergMarquardt` on `residuals` (default);
+- ``"gn"``: `optimistix.GaussNewton` (undamped; every step is taken);
+- ``"bfgs"``: `optimistix.BFGS` on the scalar loss sum rho(r), for the robust losses
+  ``loss="huber"`` / ``"cauchy"`` (``loss_scale`` in relative-residual units).
+
+The two least-squares solvers differentiate `residuals` in forward mode (jax.linearize,
+one jvp per unknown to materialise the Jacobian). Each stage is one call of
+`optx.least_squares(..., throw=False)` (or `optx.minimise`) inside one `eqx.filter_jit`,
+so a second fit of the same scene structure and image size compiles nothing. The loss of
+every step is recorded through the solvers' `verbose` hook (a `jax.debug.callback`,
+ordered), since optimistix returns no history.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jax.flatten_util import ravel_pytree
+
+from render import Scene
+from render._metrics import block_average
+
+from ._errors import FitError
+from ._params import apply_params, check_materials, initial_params, param_names
+from ._residuals import LOSSES, FitArgs, model_images, residuals, scalar_loss
+from ._result import FitResult, MaterialFit, StageInfo
+from ._targets import check_mask, check_target, read_mask, read_target
+
+SOLVERS = ("lm", "gn", "bfgs")
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One stage of a coarse-to-fine schedule: render at 1/`downsample` of the camera's
+    resolution (targets and masks are averaged over downsample x downsample blocks, which
+    equals a render at that resolution for a box pixel filter), optionally with other
+    `spp` / `sss_samples`, for at most `max_steps` solver steps (default: the fit's)."""
+
+    downsample: int = 1
+    spp: int | None = None
+    sss_samples: int | None = None
+    max_steps: int | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> "Stage":
+        """``"K[:SPP[:SSS[:STEPS]]]"``, e.g. ``"4:32"`` (1/4 resolution, 32 spp)."""
+        parts = text.split(":")
+        if not 1 <= len(parts) <= 4 or not all(p.strip().isdigit() or p.strip() == "" for p in parts):
+            raise FitError(f"bad schedule stage {text!r}: expected K[:SPP[:SSS[:STEPS]]] with positive integers, e.g. 4:32")
+        vals = [int(p) if p.strip() else None for p in parts] + [None] * (4 - len(parts))
+        if vals[0] is None:
+            raise FitError(f"bad schedule stage {text!r}: the downsampling factor K is required")
+        return cls(*vals)
+
+
+# --- loss history through the solvers' verbose hook ----------------------------------------
+
+
+class _Recorder:
+    def __init__(self, printer: Callable | None):
+        self.rows: list[tuple[float, float, float]] = []
+        self.printer = printer
+
+
+_RECORDERS: list[_Recorder] = []
+
+
+def _host_record(trial, accepted):
+    if _RECORDERS:
+        rec = _RECORDERS[-1]
+        rec.rows.append((float(trial), float(accepted), time.perf_counter()))
+        if rec.printer is not None:
+            rec.printer(len(rec.rows), float(trial), float(accepted))
+
+
+def _verbose(**kw):
+    """The `verbose` callable given to every solver: sends the loss at the step's trial
+    point and at the last accepted point to the host (same function object every time,
+    so the compiled solve is re-used between fits)."""
+    jax.debug.callback(_host_record, kw["loss_this_step"][1], kw["loss_last_accepted_step"][1], ordered=True)
+
+
+def make_solver(name: str, rtol: float, atol: float):
+    """The optimistix solver for ``"lm"``, ``"gn"`` or ``"bfgs"``."""
+    if name == "lm":
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=_verbose)
+    if name == "gn":
+        return optx.GaussNewton(rtol=rtol, atol=atol, verbose=_verbose)
+    if name == "bfgs":
+        return optx.BFGS(rtol=rtol, atol=atol, verbose=_verbose)
+    raise FitError(f"unknown solver {name!r}; expected one of {', '.join(SOLVERS)}")
+
+
+def _flat_jacobian(jac_tree, n: int) -> jax.Array:
+    return jnp.concatenate([x.reshape(n, -1) for x in jax.tree_util.tree_leaves(jac_tree)], axis=1)
+
+
+@eqx.filter_jit
+def _solve(solver, y0, args: FitArgs, max_steps: int, loss: str, loss_scale: float):
+    """One stage: the solve, then the residuals, Jacobian (N, P) and model images at the
+    solution."""
+    if isinstance(solver, optx.AbstractLeastSquaresSolver):
+        sol = optx.least_squares(residuals, solver, y0, args, max_steps=max_steps, throw=False)
+        # the state holds the residual and the linearisation at the last accepted point,
+        # which is the returned value
+        res = sol.state.f_info.residual
+        jac = sol.state.f_info.jac.as_matrix()
+    else:
+        sol = optx.minimise(scalar_loss, solver, y0, (args, loss, loss_scale), max_steps=max_steps, throw=False)
+        res = residuals(sol.value, args)
+        jac = _flat_jacobian(jax.jacfwd(residuals)(sol.value, args), res.shape[0])
+    return sol.value, sol.result, sol.stats["num_steps"], res, jac, model_images(sol.value, args)
+
+
+# --- inputs ----------------------------------------------------------------------------------
+
+
+def _as_list(x) -> list:
+    if isinstance(x, (list, tuple)):
+        return list(x)
+    return [x]
+
+
+def _load_targets(scenes, targets) -> list[np.ndarray]:
+    out = []
+    for i, (scene, t) in enumerate(zip(scenes, targets)):
+        w, h = scene.camera.width, scene.camera.height
+        if isinstance(t, (str, os.PathLike)):
+            out.append(read_target(t, w, h))
+        else:
+            out.append(check_target(t, w, h, name=f"target {i}"))
+    return out
+
+
+def _load_masks(scenes, mask, n) -> list[np.ndarray]:
+    if mask is None:
+        return [np.ones((s.camera.height, s.camera.width), bool) for s in scenes]
+    masks = _as_list(mask) if isinstance(mask, (list, tuple)) else [mask] * n
+    if len(masks) != n:
+        raise FitError(f"got {len(masks)} masks for {n} targets; give one mask, or one per target")
+    out = []
+    for i, (scene, m) in enumerate(zip(scenes, masks)):
+        w, h = scene.camera.width, scene.camera.height
+        if m is None:
+            out.append(np.ones((h, w), bool))
+        elif isinstance(m, (str, os.PathLike)):
+            out.append(read_mask(m, w, h))
+        else:
+            out.append(check_mask(m, w, h, name=f"mask {i}"))
+    return out
+
+
+def _block_min(mask: np.ndarray, k: int) -> np.ndarray:
+    h, w = mask.shape
+    return mask[: h // k * k, : w // k * k].reshape(h // k, k, w // k, k).all(axis=(1, 3))
+
+
+def _stage_inputs(scenes, targets, masks, stage: Stage, names):
+    """Scenes, targets and masks at the stage's resolution and sample counts."""
+    k = stage.downsample
+    if not isinstance(k, int) or k < 1:
+        raise FitError(f"schedule: the downsampling factor must be a positive integer, got {k!r}")
+    out_s, out_t, out_m = [], [], []
+    for scene, tgt, m, name in zip(scenes, targets, masks, names):
+        w, h = scene.camera.width, scene.camera.height
+        if w % k or h % k:
+            raise FitError(f"schedule: downsampling by {k} needs the image size to be a multiple of {k}, "
+                           f"but {name} is {w}x{h}")
+        changes = {key: v for key, v in (("spp", stage.spp), ("sss_samples", stage.sss_samples)) if v is not None}
+        if changes:
+            try:
+                scene = scene.with_settings(**changes)
+            except ValueError as e:
+                raise FitError(f"schedule: {e}") from None
+        if k > 1:
+            scene = scene.with_camera(width=w // k, height=h // k)
+            tgt = block_average(tgt, k)
+            m = _block_min(m, k)
+            if not m.any():
+                raise FitError(f"schedule: at 1/{k} resolution no 'k x k' block of {name} lies wholly inside the mask")
+        out_s.append(scene)
+        out_t.append(tgt)
+        out_m.append(m)
+    return out_s, out_t, out_m
+
+
+def _make_args(scenes, keys, targets, masks, materials, fit_exposure) -> FitArgs:
+    uniq, ukeys, scene_of = [], [], []
+    for s, k in zip(scenes, keys):
+        for j, (u, uk) in enumerate(zip(uniq, ukeys)):
+            if u is s and uk is k:
+                scene_of.append(j)
+                break
+        else:
+            uniq.append(s)
+            ukeys.append(k)
+            scene_of.append(len(uniq) - 1)
+    tgts, wts = [], []
+    for s, t, m in zip(scenes, targets, masks):
+        dt = s.dtype
+        mean = float(np.mean(t[m]))
+        tgts.append(jnp.asarray(t, dt))
+        wts.append(jnp.asarray(m[..., None] / mean, dt))
+    return FitArgs(tuple(uniq), tuple(ukeys), tuple(tgts), tuple(wts), tuple(scene_of), tuple(materials), fit_exposure)
+
+
+# --- the fit ---------------------------------------------------------------------------------
+
+
+def fit_materials(
+    scene: Scene | Sequence[Scene],
+    targets,
+    materials: str | Sequence[str],
+    *,
+    mask=None,
+    fit_exposure: bool = False,
+    solver: str = "lm",
+    loss: str = "l2",
+    loss_scale: float = 0.1,
+    init=None,
+    schedule: Sequence[Stage | str] | None = None,
+    key=None,
+    max_steps: int = 100,
+    rtol: float = 1e-5,
+    atol: float = 1e-6,
+    progress: Callable[[int, float, float], None] | None = None,
+) -> FitResult:
+    """Fit sigma_a and sigma_s (RGB, 1/mm) of translucent `materials` so that renders of
+    `scene` match `targets`.
+
+    **Arguments:**
+
+    - `scene`: a `render.Scene`, or one scene per target (e.g. different views or
+      lights of the same materials).
+    - `targets`: one target or a list: image paths (EXR linear; PNG/JPEG decoded from
+      sRGB) or linear (H, W, 3) arrays, each the size of its scene's camera.
+    - `materials`: name(s) of the translucent materials to fit.
+    - `mask`: None, one mask for every target, or one per target (path or array;
+      non-zero = use the pixel).
+    - `fit_exposure`: also fit one exposure scale per target (absorbs an unknown light
+      level; the absolute albedo is then only constrained by colour and blur).
+    - `solver`: ``"lm"`` (Levenberg-Marquardt, default), ``"gn"`` (Gauss-Newton) or
+      ``"bfgs"`` (BFGS on a scalar loss); `loss`: ``"l2"``, ``"huber"`` or ``"cauchy"``
+      (robust losses need ``solver="bfgs"``) with scale `loss_scale` (relative units).
+    - `init`: initial guess: None (the scene's values), a preset name for every
+      material, or a mapping material -> preset name or {"sigma_a": ..., "sigma_s": ...}.
+    - `schedule`: stages, coarse first (`Stage` or ``"K[:SPP[:SSS[:STEPS]]]"``); default
+      one stage at full resolution.
+    - `key`: the fixed `jax.random` key of every render (default: each scene's seed).
+    - `max_steps`, `rtol`, `atol`: solver limits (tolerances on the log-parameters and
+      on the relative residuals, optimistix's Cauchy termination).
+    - `progress`: called on the host after every step with (step, trial loss, accepted
+      loss).
+
+    **Returns:** a `FitResult`. Standard errors come from the Gauss-Newton Hessian of the
+    last stage, (J^T J)^-1 times the residual variance, propagated from the
+    log-parameters to 1/mm (delta method: err(sigma) = sigma err(log sigma)).
+
+    **Raises:** `FitError` (a ValueError) for bad targets, masks, materials or options;
+    `render.ImageError` for unreadable image files.
+    """
+    t_start = time.perf_counter()
+    if solver not in SOLVERS:
+        raise FitError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}")
+    if loss not in LOSSES:
+        raise FitError(f"unknown loss {loss!r}; expected one of {', '.join(LOSSES)}")
+    if loss != "l2" and solver != "bfgs":
+        raise FitError(f"loss {loss!r} is a robust scalar loss: use solver='bfgs' (lm and gn minimise the plain sum of squares)")
+    if not (isinstance(loss_scale, (int, float)) and loss_scale > 0):
+        raise FitError(f"loss_scale must be a positive number, got {loss_scale!r}")
+    if not (isinstance(max_steps, int) and max_steps >= 1):
+        raise FitError(f"max_steps must be a positive integer, got {max_steps!r}")
+    target_list = _as_list(targets)
+    if not target_list:
+        raise FitError("no target image given")
+    scenes = _as_list(scene)
+    if len(scenes) == 1:
+        scenes = scenes * len(target_list)
+    if len(scenes) != len(target_list):
+        raise FitError(f"got {len(scenes)} scenes for {len(target_list)} targets; give one scene, or one per target")
+    for s in scenes:
+        if not isinstance(s, Scene):
+            raise FitError(f"expected a render.Scene, got {type(s).__name__}")
+    names = check_materials(scenes[0], materials)
+    for s in scenes[1:]:
+        check_materials(s, names)
+    tgts = _load_targets(scenes, target_list)
+    masks = _load_masks(scenes, mask, len(tgts))
+    tnames = [str(t) if isinstance(t, (str, os.PathLike)) else f"target {i}" for i, t in enumerate(target_list)]
+    for t, m, n in zip(tgts, masks, tnames):
+        if not t[m].max() > 0:
+            raise FitError(f"{n}: the target is black everywhere inside the mask")
+    keys = [key if key is not None else jax.random.key(s.settings.seed) for s in scenes]
+    stages = [Stage() if s is None else Stage.parse(s) if isinstance(s, str) else s for s in (schedule or [None])]
+    if not stages:
+        raise FitError("schedule: give at least one stage")
+
+    y = initial_params(scenes[0], names, len(tgts), fit_exposure, init)
+    sol_obj = make_solver(solver, rtol, atol)
+    losses, stage_of, trials, infos = [], [], [], []
+    last = None
+    for si, stage in enumerate(stages):
+        s_scenes, s_tgts, s_masks = _stage_inputs(scenes, tgts, masks, stage, tnames)
+        args = _make_args(s_scenes, keys, s_tgts, s_masks, names, fit_exposure)
+        rec = _Recorder(progress)
+        _RECORDERS.append(rec)
+        t0 = time.perf_counter()
+        try:
+            value, result, nsteps, res, jac, imgs = _solve(sol_obj, y, args, stage.max_steps or max_steps, loss, float(loss_scale))
+            jax.block_until_ready((value, res, jac, imgs))
+            jax.effects_barrier()
+        finally:
+            _RECORDERS.remove(rec)
+        elapsed = time.perf_counter() - t0
+        y = value
+        res = np.asarray(res, np.float64)
+        final_loss = float(scalar_loss(value, (args, loss, float(loss_scale)))) if solver == "bfgs" else 0.5 * float(res @ res)
+        # loss after step k = the last accepted loss seen by step k + 1; the first step sees the start
+        rows = rec.rows
+        hist = ([rows[0][0]] if rows else []) + [r[1] for r in rows[1:]] + [final_loss]
+        losses += hist
+        stage_of += [si] * len(hist)
+        trials += [r[0] for r in rows]
+        times = np.diff([r[2] for r in rows])
+        step_time = float(np.median(times)) if len(times) else float("nan")
+        ok = bool(result == optx.RESULTS.successful)
+        msg = "" if ok else optx.RESULTS[result]
+        sc0 = s_scenes[0]
+        infos.append(StageInfo(stage.downsample, sc0.camera.width, sc0.camera.height, sc0.settings.spp,
+                               sc0.settings.sss_samples, int(nsteps), msg, ok, final_loss, elapsed))
+        last = (args, res, np.asarray(jac, np.float64), imgs, s_tgts, s_masks, step_time, ok, msg)
+
+    args, res, jac, imgs, s_tgts, s_masks, step_time, ok, msg = last
+    flat, _ = ravel_pytree(y)
+    P = flat.shape[0]
+    used = np.concatenate([np.repeat(m.ravel(), 3) for m in s_masks])
+    n_used = int(used.sum())
+    dof = max(n_used - P, 1)
+    s2 = float(res @ res) / dof
+    cov = s2 * np.linalg.pinv(jac.T @ jac)
+    se = np.sqrt(np.maximum(np.diag(cov), 0))
+    pnames = param_names(names, len(tgts) if fit_exposure else 0)
+    idx = {n: i for i, n in enumerate(pnames)}
+
+    mats = {}
+    for mi, name in enumerate(names):
+        p = scenes[0].material_params(name)
+        info = scenes[0].structure.material(name)
+        sa = np.exp(np.asarray(y["log_sigma_a"][mi], np.float64))
+        ss = np.exp(np.asarray(y["log_sigma_s"][mi], np.float64))
+        sa_e = sa * np.array([se[idx[f"log_sigma_a[{name}][{c}]"]] for c in "RGB"])
+        ss_e = ss * np.array([se[idx[f"log_sigma_s[{name}][{c}]"]] for c in "RGB"])
+        mats[name] = MaterialFit(name, sa, ss, sa_e, ss_e, np.asarray(p["g"], np.float64), float(p["ior"]),
+                                 float(p["mm_per_unit"]), bool(info.single_scattering))
+    exposure = exposure_err = None
+    if fit_exposure:
+        exposure = np.exp(np.asarray(y["log_exposure"], np.float64))
+        exposure_err = exposure * np.array([se[idx[f"log_exposure[{t}]"]] for t in range(len(tgts))])
+    images = tuple(np.asarray(i, np.float32) for i in imgs)
+    rel = np.array([np.sqrt(np.mean(((im - t) ** 2)[m])) / np.mean(t[m]) for im, t, m in zip(images, s_tgts, s_masks)])
+    fitted_scene = apply_params(scenes[0], y, names)
+    return FitResult(
+        materials=mats, exposure=exposure, exposure_err=exposure_err,
+        loss_history=np.asarray(losses), history_stage=np.asarray(stage_of, int), trial_losses=np.asarray(trials),
+        success=ok, result=msg, num_steps=int(sum(i.num_steps for i in infos)), stages=tuple(infos),
+        covariance=cov, param_names=tuple(pnames), images=images, targets=tuple(np.asarray(t, np.float32) for t in s_tgts),
+        masks=tuple(s_masks), rel_rmse=rel, time_s=time.perf_counter() - t_start, step_time_s=step_time,
+        solver=solver, loss=loss, scene=fitted_scene,
+    )
