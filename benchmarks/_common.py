@@ -144,9 +144,22 @@ def plt():
     return pyplot
 
 
+def tidy(fig, top: float = 0.93) -> None:
+    """No minor tick labels on log axes (they collide on short ranges); no overlaps."""
+    from matplotlib.ticker import NullFormatter
+
+    for ax in fig.axes:
+        if ax.get_xscale() == "log":
+            ax.xaxis.set_minor_formatter(NullFormatter())
+        if ax.get_yscale() == "log":
+            ax.yaxis.set_minor_formatter(NullFormatter())
+    fig.tight_layout(rect=(0, 0, 1, top))
+
+
 def save_fig(fig, name: str, quick: bool) -> str:
     """docs/NAME.png (benchmarks/out/quick_NAME.png for --quick runs, so that a smoke run
     never overwrites the published plots)."""
+    tidy(fig)
     path = out_path(f"quick_{name}.png") if quick else os.path.join(DOCS, f"{name}.png")
     fig.savefig(path, dpi=110, bbox_inches="tight")
     return path

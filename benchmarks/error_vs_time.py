@@ -265,7 +265,13 @@ def main(argv=None):
     p = C.parser(__doc__)
     p.add_argument("--scenes", nargs="*", help="scene names (default: every scene in examples/scenes/)")
     p.add_argument("--budget", type=float, default=1.0, help="scale every time budget (default 1)")
+    p.add_argument("--replot", action="store_true", help="redraw the plots from the last run's JSON")
     args = p.parse_args(argv)
+    if args.replot:
+        with open(C.out_path("quick_error_vs_time.json" if args.quick else "error_vs_time.json")) as f:
+            for name in plots(json.load(f), args.quick):
+                print("wrote", name)
+        return 0
     clock = C.Clock()
     quick = args.quick
     names = args.scenes or (["glass_sphere", "milk_sphere"] if quick else None)
@@ -367,7 +373,7 @@ def plots(results, quick):
     # one panel per scene: every passes-configuration's error against time
     cols = min(len(names), 4)
     rows = math.ceil(len(names) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.6 * rows), squeeze=False)
     for ax, name in zip(axes.flat, names):
         r = results[name]
         for c in r["configs"]:

@@ -12,7 +12,8 @@ chunks as the render (chunk_size 65536):
 * intersection: the above plus a chain of 1, 4 and 8 `nearest_hit` queries per camera
   ray (each from the previous hit, mirrored); the slope is the cost of one query, times
   the queries the render program runs per sample (render._bench.ray_queries_per_sample)
-  = the intersection share;
+  = the intersection share (the same chain with the lax.scan unrolled is timed too:
+  the cost of running the bounce loop as an XLA while loop);
 * host overhead: a 1x1, 1 spp render of the same scene (dispatch and fixed costs);
 * shading and path bookkeeping: the rest of the full render.
 
@@ -73,7 +74,7 @@ def kernels(scene, chunk=65536):
         seed = seed_from_key(key)
         return jax.lax.map(lambda idx: jnp.sum(rays(sc, seed, idx)), ids)
 
-    def hits(n):
+    def hits(n, unroll=1):
         """Sampling plus a chain of n intersection queries per camera ray (each from the
         previous hit point, mirrored about the normal there) in a lax.scan, as the
         integrator runs its bounces."""
@@ -94,7 +95,7 @@ def kernels(scene, chunk=65536):
                         return (p, dd - 2 * dot(dd, nrm) * nrm, h.slot, acc + t), None
 
                     c0 = (sc.camera.eye, dd, jnp.asarray(-1, jnp.int32), jnp.zeros((), dd.dtype))
-                    return jax.lax.scan(step, c0, None, length=n)[0][3]
+                    return jax.lax.scan(step, c0, None, length=n, unroll=unroll)[0][3]
 
                 return jnp.sum(jax.vmap(q)(d))
 
@@ -114,6 +115,7 @@ def profile_specular(name, scene, repeat):
     ns = (1, 4, 8)
     th = [timed(hits(n), (scene, key), repeat) for n in ns]
     per_query = max(float(np.polyfit(ns, th, 1)[0]), 0.0)  # slope: seconds per query
+    t_unrolled = timed(hits(8, unroll=8), (scene, key), repeat)  # the same 8 queries, loop unrolled
     q = _bench.ray_queries_per_sample(scene)
     t_int = per_query * q
     tiny = scene.with_camera(width=1, height=1).with_settings(spp=1)
@@ -125,7 +127,8 @@ def profile_specular(name, scene, repeat):
             ["host overhead (1x1 render)", f"{t_over:.4f}", f"{100 * t_over / t_full:.0f} %"],
             ["shading, Fresnel, path bookkeeping (rest)", f"{rest:.4f}", f"{100 * rest / t_full:.0f} %"]]
     note = (f"{name} {scene.camera.width}x{scene.camera.height}, {scene.settings.spp} spp; sampling + a chain of "
-            f"1, 4, 8 queries per camera ray: {', '.join(f'{x:.4f}' for x in th)} s (slope = one query)")
+            f"1, 4, 8 queries per camera ray: {', '.join(f'{x:.4f}' for x in th)} s (slope = one query); "
+            f"the 8 with the scan unrolled: {t_unrolled:.4f} s ({th[-1] / t_unrolled:.1f}x faster)")
     return rows, note
 
 

@@ -30,8 +30,17 @@ import numpy as np
 
 # -- memory --------------------------------------------------------------------------------
 def peak_rss_mb() -> float:
-    """Peak resident set size of this process so far, in MB (getrusage; includes the
-    memory XLA used while compiling)."""
+    """Peak resident set size of this process so far, in MB (includes the memory XLA used
+    while compiling). On Linux the high-water mark of this process's own address space
+    (VmHWM): getrusage's ru_maxrss survives fork and exec, so a subprocess would report
+    its parent's peak when that was higher."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except (OSError, ValueError, IndexError):
+        pass
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak / 1024.0 if sys.platform != "darwin" else peak / 2**20  # KB on Linux, bytes on macOS
 
