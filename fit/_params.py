@@ -88,7 +88,9 @@ def _initial_values(scene: Scene, name: str, init) -> tuple[np.ndarray, np.ndarr
 
 
 def initial_params(scene: Scene, materials: Sequence[str], n_targets: int, fit_exposure: bool, init=None) -> dict:
-    """The starting `params` pytree (see the module docstring), in the scene's dtype.
+    """The starting `params` pytree (see the module docstring), in JAX's default float
+    (float64 when x64 is enabled, whatever the scene's dtype: optimistix's damped
+    operators take the default float, and `with_material` casts back to the scene).
     `init` is None (start from the scene), a preset name for every material, or a
     mapping material name -> preset name or {"sigma_a": ..., "sigma_s": ...}."""
     if init is not None and not isinstance(init, (str, Mapping)):
@@ -103,7 +105,7 @@ def initial_params(scene: Scene, materials: Sequence[str], n_targets: int, fit_e
         sa, ss = _initial_values(scene, name, guess)
         la.append(np.log(np.maximum(sa, SIGMA_FLOOR)))
         ls.append(np.log(np.maximum(ss, SIGMA_FLOOR)))
-    dt = scene.dtype
+    dt = jnp.result_type(float)
     params = {"log_sigma_a": jnp.asarray(np.stack(la), dt), "log_sigma_s": jnp.asarray(np.stack(ls), dt)}
     if fit_exposure:
         params["log_exposure"] = jnp.zeros((n_targets,), dt)

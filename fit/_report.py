@@ -45,8 +45,7 @@ def side_by_side(path, result: FitResult) -> None:
         axes[i, 1].set_title(f"fit (rel. RMSE {result.rel_rmse[i]:.3f})")
         import matplotlib
 
-        cmap = matplotlib.colormaps["RdBu_r"].copy()
-        cmap.set_bad("0.6")
+        cmap = matplotlib.colormaps["RdBu_r"].with_extremes(bad="0.6")
         im = axes[i, 2].imshow(diff, cmap=cmap, vmin=-lim, vmax=lim, interpolation="nearest")
         axes[i, 2].set_title("(fit - target) / mean(target)")
         fig.colorbar(im, ax=axes[i, 2], fraction=0.046, pad=0.04)

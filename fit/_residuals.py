@@ -61,9 +61,11 @@ def model_images(params, args: FitArgs) -> tuple[Array, ...]:
 
 def residuals(params, args: FitArgs) -> Float[Array, " n"]:
     """Masked relative residuals (model - target) / mean(target), flattened over every
-    target (masked-out pixels give 0)."""
+    target (masked-out pixels give 0), in the dtype of `params` (the solvers need the
+    residuals and the unknowns in one dtype; the scene may render in float32)."""
     imgs = model_images(params, args)
-    return jnp.concatenate([(w * (img - tgt)).ravel() for img, tgt, w in zip(imgs, args.targets, args.weights)])
+    dt = jax.tree_util.tree_leaves(params)[0].dtype
+    return jnp.concatenate([(w * (img - tgt)).ravel() for img, tgt, w in zip(imgs, args.targets, args.weights)]).astype(dt)
 
 
 # --- scalar losses for the minimisation option (BFGS) -------------------------------------

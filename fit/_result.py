@@ -26,6 +26,7 @@ class MaterialFit:
     ior: float
     mm_per_unit: float
     single_scattering: bool
+    dtype: str = "float64"  # of the scene: numbers are written with the digits that round-trip in it
 
     @property
     def sigma_s_prime(self) -> np.ndarray:
@@ -37,7 +38,7 @@ class MaterialFit:
         return self.sigma_s_err * (1 - self.g)
 
     def as_dict(self) -> dict[str, Any]:
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "dtype"}
         out["sigma_s_prime"] = self.sigma_s_prime
         out["sigma_s_prime_err"] = self.sigma_s_prime_err
         return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in out.items()}

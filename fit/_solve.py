@@ -364,7 +364,8 @@ def fit_materials(
         sa_e = sa * np.array([se[idx[f"log_sigma_a[{name}][{c}]"]] for c in "RGB"])
         ss_e = ss * np.array([se[idx[f"log_sigma_s[{name}][{c}]"]] for c in "RGB"])
         mats[name] = MaterialFit(name, sa, ss, sa_e, ss_e, np.asarray(p["g"], np.float64), float(p["ior"]),
-                                 float(p["mm_per_unit"]), bool(info.single_scattering))
+                                 float(p["mm_per_unit"]), bool(info.single_scattering),
+                                 str(np.dtype(scenes[0].dtype)))
     exposure = exposure_err = None
     if fit_exposure:
         exposure = np.exp(np.asarray(y["log_exposure"], np.float64))

@@ -9,16 +9,22 @@ import numpy as np
 from ._result import FitResult, MaterialFit
 
 
-def _num(x) -> str:
-    """A float as TOML: the shortest repr that reads back to the same float64."""
+def _num(x, dtype: str = "float64") -> str:
+    """A float as TOML: the shortest decimal that reads back to the same value in the
+    scene's dtype (1.3, not 1.2999999523162842, for a float32 scene)."""
+    if dtype == "float32":  # explicit: str() of a numpy scalar follows the print options
+        v = np.float32(x)
+        if v != 0 and not 1e-5 <= abs(v) < 1e16:
+            return np.format_float_scientific(v, unique=True, trim="0")
+        return np.format_float_positional(v, unique=True, trim="0")
     return repr(float(x))
 
 
-def _rgb(v) -> str:
+def _rgb(v, dtype) -> str:
     v = np.asarray(v, np.float64).reshape(-1)
     if np.all(v == v[0]):
-        return _num(v[0])
-    return "[" + ", ".join(_num(x) for x in v) + "]"
+        return _num(v[0], dtype)
+    return "[" + ", ".join(_num(x, dtype) for x in v) + "]"
 
 
 def material_table(m: MaterialFit) -> str:
@@ -31,13 +37,13 @@ def material_table(m: MaterialFit) -> str:
         f"# reduced scattering sigma_s' = sigma_s (1 - g) = [{', '.join(f'{x:.6g}' for x in m.sigma_s_prime)}] (1/mm)",
         f"[materials.{m.name}]",
         'type = "translucent"',
-        f"sigma_a = [{', '.join(_num(x) for x in m.sigma_a)}]",
-        f"sigma_s = [{', '.join(_num(x) for x in m.sigma_s)}]",
-        f"g = {_rgb(m.g)}",
-        f"ior = {_num(m.ior)}",
+        f"sigma_a = [{', '.join(_num(x, m.dtype) for x in m.sigma_a)}]",
+        f"sigma_s = [{', '.join(_num(x, m.dtype) for x in m.sigma_s)}]",
+        f"g = {_rgb(m.g, m.dtype)}",
+        f"ior = {_num(m.ior, m.dtype)}",
     ]
     if m.mm_per_unit != 1.0:
-        lines.append(f"mm_per_unit = {_num(m.mm_per_unit)}")
+        lines.append(f"mm_per_unit = {_num(m.mm_per_unit, m.dtype)}")
     if not m.single_scattering:
         lines.append("single_scattering = false")
     return "\n".join(lines) + "\n"
