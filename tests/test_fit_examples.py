@@ -1,0 +1,53 @@
+"""examples/fit_marble.py and examples/gradient_image.py run with --quick and write their
+files (finite images; the fitted TOML loads back)."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+import tomllib
+
+import numpy as np
+
+from render._image_io import read_image
+
+EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
+if EXAMPLES not in sys.path:
+    sys.path.insert(0, EXAMPLES)  # the scripts import their helper `_example_common`
+
+
+def _read_toml(path):
+    with open(path, "rb") as f:
+        return tomllib.load(f)
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(f"example_{name}", os.path.join(EXAMPLES, f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_fit_marble_quick(tmp_path, capsys):
+    out = _load("fit_marble").main(["--quick", "--out", str(tmp_path)])
+    text = capsys.readouterr().out
+    assert "fit_marble: done in" in text and "sigma_a" in text
+    for key in ("png", "loss", "exr", "toml"):
+        assert os.path.getsize(out[key]) > 0
+    img = read_image(out["exr"])
+    assert img.shape == (16, 36, 3) and np.all(np.isfinite(img)) and img.mean() > 1e-3
+    table = _read_toml(out["toml"])["materials"]["marble_mid"]
+    assert table["type"] == "translucent" and table["mm_per_unit"] == 10.0
+    res = out["result"]
+    assert res.num_steps <= 3 and res.loss_history[-1] < res.loss_history[0]
+
+
+def test_gradient_image_quick(tmp_path, capsys):
+    out = _load("gradient_image").main(["--quick", "--out", str(tmp_path)])
+    assert "gradient_image: jvp in" in capsys.readouterr().out
+    d = read_image(out["exr"])
+    assert d.shape == (24, 24, 3) and np.all(np.isfinite(d))
+    assert np.all(d[..., 1:] == 0)  # green and blue do not depend on red sigma_a
+    assert np.abs(d[..., 0]).max() > 0
+    assert os.path.getsize(out["png"]) > 0 and os.path.getsize(out["render_png"]) > 0

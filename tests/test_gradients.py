@@ -1,0 +1,376 @@
+"""Gradient checks of the whole render: forward (jax.jvp) and reverse (jax.grad) mode
+against central finite differences, in float64, with the same key (common random numbers).
+
+Two kinds of scene parameter behave differently under a fixed key:
+
+* Parameters that enter no sampling decision (light radiance; the ior of glass with
+  ``branching = "tree"``, where no Fresnel choice is drawn) make the fixed-key render a
+  smooth function: AD must equal the same-key finite difference pixel by pixel.
+* The translucent coefficients (sigma_a, sigma_s, g, ior of milk) also steer the BSSRDF
+  sampling: radii and scattering distances are drawn from the current (detached)
+  coefficients, sheet sec. 3.4 rule (a). AD then differentiates the estimator with the
+  samples held fixed, which is the derivative of the EXPECTED image; the fixed-key render
+  itself moves its samples and jumps (e.g. the real/virtual monopole choice), so its
+  finite difference at tiny eps differs (by tens of per cent: the fixed-key render is a
+  staircase whose steps have the wrong slope, compensated by rare jumps). These are
+  checked in expectation: the mean of AD over 24 keys against the mean of same-key
+  central differences at a wide eps, within 5 standard errors of the paired difference
+  plus a stated O(eps^2) allowance. The per-key check is kept as a strict xfail (slow)
+  that flips when the render can freeze its sampling coefficients.
+
+Step sizes follow optimistix tests/helpers.py: eps = sqrt(float64 eps) * scale for the
+smooth checks.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import render
+
+HERE = os.path.dirname(__file__)
+SCENES = os.path.join(HERE, "..", "examples", "scenes")
+F64 = jnp.float64
+EPS = float(np.sqrt(np.finfo(np.float64).eps))  # 1.5e-8
+
+
+def _data(name):
+    with open(os.path.join(SCENES, name + ".toml"), "rb") as f:
+        return tomllib.load(f)
+
+
+def _tiny(data, w=8, h=8, **settings):
+    scene = render.scene_from_dict(data, dtype=F64, **settings)
+    return scene.with_camera(width=w, height=h)
+
+
+def _central(f, x, t, eps):
+    return (f(x + eps * t) - f(x - eps * t)) / (2 * eps)
+
+
+# Module-level jitted maps of (setter, scene, key, x): a setter is a plain module-level
+# function (static, hashed by identity) placing the parameter vector x into the scene, so
+# tests with the same scene structure share one compilation.
+
+
+@eqx.filter_jit
+def _value(setter, scene, key, x):
+    return render.render(setter(scene, x), key)
+
+
+@eqx.filter_jit
+def _jvp(setter, scene, key, x, t):
+    return jax.jvp(lambda x: render.render(setter(scene, x), key), (x,), (t,))
+
+
+@eqx.filter_jit
+def _grad(setter, scene, key, x, w):
+    return jax.grad(lambda x: jnp.sum(w * render.render(setter(scene, x), key)))(x)
+
+
+def _check_fwd_rev(setter, scene, key, x, t, *, rtol, atol_frac, key_weights=0, reverse=True):
+    """Compares jvp of the image w.r.t. x along t with the central difference per pixel,
+    and grad of <w, image> (w fixed random weights) dotted with t with the difference of
+    <w, image>. Tolerance: |AD - FD| <= rtol |FD| + atol_frac max|FD|."""
+    eps = EPS * max(1.0, float(jnp.max(jnp.abs(x))))
+    y, dy = _jvp(setter, scene, key, x, t)
+    fd = _central(lambda x: _value(setter, scene, key, x), x, t, eps)
+    dy, fd = np.asarray(dy), np.asarray(fd)
+    assert np.all(np.isfinite(dy)) and np.all(np.isfinite(fd))
+    scale = np.max(np.abs(fd))
+    assert scale > 0, "the check needs a parameter the image depends on"
+    err = np.abs(dy - fd)
+    bound = rtol * np.abs(fd) + atol_frac * scale
+    assert np.all(err <= bound), f"jvp vs FD: worst excess {np.max(err - bound):.3g} (scale {scale:.3g})"
+    if not reverse:
+        return dy, fd
+    w = jax.random.uniform(jax.random.key(key_weights), y.shape, F64)
+    g = _grad(setter, scene, key, x, w)
+    rev = float(jnp.dot(g, t))
+    fd_s = float(np.sum(np.asarray(w) * fd))
+    fwd_s = float(np.sum(np.asarray(w) * dy))
+    assert abs(rev - fwd_s) <= 1e-9 * max(abs(fwd_s), 1e-300) + 1e-12, (rev, fwd_s)  # fwd and rev agree
+    assert abs(rev - fd_s) <= rtol * abs(fd_s) + atol_frac * scale * w.size, (rev, fd_s)
+    return dy, fd
+
+
+# --- parameters outside every sampling decision: exact per pixel -------------------------
+
+
+@pytest.mark.slow
+def test_light_radiance_gradients_match_finite_differences():
+    """milk_sphere: environment and sphere-light radiance (the image is linear in them,
+    so FD is exact up to rounding): 1e-7 relative."""
+    scene = _tiny(_data("milk_sphere"), spp=2, sss_samples=4, light_samples=1)
+    x = jnp.concatenate([scene.environment.radiance, scene.sphere_lights.radiance[0]])
+    for t in (jnp.array([1.0, 0, 0, 0, 0, 0]), jnp.array([0, 0, 0, 0, 1.0, 0]), jnp.ones(6)):
+        _check_fwd_rev(_set_radiance, scene, jax.random.key(3), x, t, rtol=1e-7, atol_frac=1e-9)
+
+
+def _set_radiance(scene, x):  # x = [environment RGB, lamp RGB]
+    s = eqx.tree_at(lambda s: s.environment.radiance, scene, x[:3])
+    return eqx.tree_at(lambda s: s.sphere_lights.radiance, s, x[None, 3:])
+
+
+def _absorbing_glass_sphere(ior):
+    return {
+        "camera": {"eye": [0.0, 0.0, 4.0], "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "fov": 35},
+        "render": {"spp": 2, "max_depth": 2, "branching": "tree"},
+        "lights": [{"type": "environment", "radiance": 1.0}],
+        "materials": {"glass": {"type": "dielectric", "ior": ior, "absorption": [0.6, 0.3, 0.1]}},
+        "shapes": [{"type": "sphere", "center": [0.0, 0.0, 0.0], "radius": 1.0, "material": "glass"}],
+    }
+
+
+def _set_glass_ior(scene, x):
+    return scene.with_material("glass", ior=x[0])
+
+
+@pytest.mark.parametrize("ior", [1.5, 1.02, 2.4])
+def test_glass_ior_gradients_match_finite_differences(ior):
+    """An absorbing glass sphere in a constant sky, full ray tree (no Fresnel choice is
+    drawn, so nothing random depends on ior): ior moves the refracted paths and the
+    Fresnel weights, never the silhouette. Ordinary (1.5), nearly index-matched (1.02)
+    and strongly refracting (2.4). Tolerance 1e-5 relative + 1e-7 of the largest."""
+    scene = _tiny(_absorbing_glass_sphere(ior))
+    _check_fwd_rev(_set_glass_ior, scene, jax.random.key(5), jnp.array([ior], F64), jnp.ones(1), rtol=1e-5, atol_frac=1e-7)
+
+
+def _glass_half_space(angle_lo, angle_hi, ior=1.5):
+    """The camera inside a glass half-space (y < 0) looking up at angles from the
+    surface normal between angle_lo and angle_hi degrees; the floor of the glass is a
+    black plane, so a pixel shows the sky through the surface: L = F_t(theta) * sky."""
+    mid = np.radians(0.5 * (angle_lo + angle_hi))
+    look = [float(np.sin(mid)), -1.0 + float(np.cos(mid)), 0.0]
+    return {
+        "camera": {"eye": [0.0, -1.0, 0.0], "look_at": look, "up": [0.0, 0.0, 1.0],
+                   "fov": float(angle_hi - angle_lo)},
+        "render": {"spp": 2, "max_depth": 1, "branching": "tree"},
+        "lights": [{"type": "environment", "radiance": 1.0}],
+        "materials": {"glass": {"type": "dielectric", "ior": ior}, "floor": {"type": "diffuse", "albedo": 0.0}},
+        "shapes": [
+            {"type": "plane", "point": [0.0, 0.0, 0.0], "normal": [0.0, 1.0, 0.0], "material": "glass"},
+            {"type": "plane", "point": [0.0, -3.0, 0.0], "normal": [0.0, 1.0, 0.0], "material": "floor"},
+        ],
+    }
+
+
+def test_glass_ior_gradient_near_the_critical_angle():
+    """Just below the critical angle (41.8 deg for ior 1.5) F_t falls steeply to 0:
+    rays between 37.5 and 41 deg (0.8 deg or more from it). The vertical fov spans the
+    angle range; the corners of the square image reach a little further from the
+    normal, still below 41.3 deg. Tolerance 1e-4 relative + 1e-6 of the largest (the
+    curvature of F_t near the critical angle costs FD accuracy). Forward mode only: reverse
+    mode is checked on the sphere (one compilation less)."""
+    scene = _tiny(_glass_half_space(37.5, 40.5))
+    dy, fd = _check_fwd_rev(_set_glass_ior, scene, jax.random.key(5), jnp.array([1.5], F64), jnp.ones(1),
+                            rtol=1e-4, atol_frac=1e-6, reverse=False)
+    assert np.all(np.abs(fd) > 0)  # every pixel transmits: the check is not vacuous
+
+
+def test_glass_ior_gradient_is_zero_under_total_internal_reflection():
+    """Beyond the critical angle every camera ray is reflected totally onto the black
+    floor: the image and its derivative are exactly 0, and finite (no NaN from the
+    sqrt of a negative cos_t^2)."""
+    scene = _tiny(_glass_half_space(44.0, 50.0))
+    x, key = jnp.array([1.5], F64), jax.random.key(5)
+    y, dy = _jvp(_set_glass_ior, scene, key, x, jnp.ones(1))
+    assert np.all(np.asarray(y) == 0)
+    assert np.all(np.asarray(dy) == 0)
+
+
+# --- translucent coefficients: AD is the derivative of the expected image ----------------
+
+MILK_PARAMS = ("log_sigma_a", "log_sigma_s", "g", "ior")
+
+
+def _milk_scene(sigma_a=None, sigma_s=None, g=None, ior=None, *, spp=2, sss=8, w=8):
+    """milk_sphere at w x w pixels; max_depth 0: the camera path ends in the BSSRDF (no
+    specular bounce to follow, one path per sample)."""
+    data = _data("milk_sphere")
+    m = data["materials"]["milk"]
+    for k, v in (("sigma_a", sigma_a), ("sigma_s", sigma_s), ("g", g), ("ior", ior)):
+        if v is not None:
+            m[k] = v
+    data["render"]["max_depth"] = 0
+    return _tiny(data, w=w, h=w, spp=spp, sss_samples=sss, light_samples=1)
+
+
+def _set_milk(scene, x):
+    """x = [sigma_a (3), sigma_s (3), g, ior] of milk."""
+    return scene.with_material("milk", sigma_a=x[0:3], sigma_s=x[3:6], g=x[6], ior=x[7])
+
+
+def _milk_x(scene):
+    p = scene.material_params("milk")
+    return jnp.concatenate([p["sigma_a"], p["sigma_s"], p["g"][:1], p["ior"][None]])
+
+
+# one compilation each for every milk test (same scene structure)
+@eqx.filter_jit
+def _milk_sum(scene, key, x):
+    return jnp.sum(render.render(_set_milk(scene, x), key), axis=(0, 1))
+
+
+@eqx.filter_jit
+def _milk_sum_jac(scene, key, x):
+    return jax.jacfwd(lambda x: jnp.sum(render.render(_set_milk(scene, x), key), axis=(0, 1)))(x)
+
+
+@eqx.filter_jit
+def _milk_sum_grad(scene, key, x, w):
+    return jax.grad(lambda x: jnp.dot(w, jnp.sum(render.render(_set_milk(scene, x), key), axis=(0, 1))))(x)
+
+
+# (name, scene arguments, reason it is an extreme)
+MILK_POINTS = [
+    ("wholemilk", {}),
+    # reduced albedo 1 - 4e-6: sigma_a 1e-5 / mm
+    ("albedo_near_1", {"sigma_a": [1e-5, 1e-5, 1e-5]}),
+    # optically thin: sigma_t = 0.05 / mm in a 20 mm sphere (optical diameter 1)
+    ("optically_thin", {"sigma_a": [0.002, 0.002, 0.002], "sigma_s": [0.05, 0.05, 0.05]}),
+]
+
+
+K_KEYS = 24
+FD_EPS = 0.2
+
+
+def _expected_jacobians(scene):
+    """AD and same-key central-difference Jacobians of the image sum (3 channels) w.r.t.
+    x = [log sigma_a (3), log sigma_s (3), g, ior], for K_KEYS keys: (K, 3, 8) each."""
+    x0 = _milk_x(scene)
+    is_log = np.arange(8) < 6
+    chain = np.where(is_log, np.asarray(x0), 1.0)  # d sigma / d log sigma = sigma
+
+    def shifted(e):  # x0 moved by e in [log sigma_a, log sigma_s, g, ior]
+        return jnp.asarray(np.where(is_log, np.asarray(x0) * np.exp(e), np.asarray(x0) + e))
+
+    ad, fd = [], []
+    for k in range(K_KEYS):
+        key = jax.random.key(100 + k)
+        ad.append(np.asarray(_milk_sum_jac(scene, key, x0)) * chain)
+        cols = []
+        for i in range(8):
+            e = FD_EPS * np.eye(8)[i]
+            cols.append((np.asarray(_milk_sum(scene, key, shifted(e))) - np.asarray(_milk_sum(scene, key, shifted(-e))))
+                        / (2 * FD_EPS))
+        fd.append(np.stack(cols, axis=1))
+    return np.array(ad), np.array(fd)
+
+
+_CACHE: dict = {}
+
+
+def _jacobians(name):
+    if name not in _CACHE:
+        with warnings.catch_warnings():  # the optically thin sphere is flagged (dipole not valid): intended
+            warnings.filterwarnings("ignore", message=".*optically thin.*")
+            _CACHE[name] = _expected_jacobians(_milk_scene(**dict(MILK_POINTS)[name]))
+    return _CACHE[name]
+
+
+def _assert_expected(name, ad, fd, cols):
+    """|mean(AD - FD)| <= 5 SE(AD - FD) + 0.03 |mean FD| + 1e-3 max|mean FD| over the
+    (channel, parameter) entries in `cols`. The 3% covers the O(eps^2) truncation of the
+    central difference at eps = 0.2 (eps^2 a^2 / 6 for an image ~ exp(a x), |a| <= 2);
+    5 SE keeps false alarms rare over the 72 entries tested. eps = 0.2 rather than a tiny
+    step: under a fixed key the render is a staircase in the milk coefficients (see the
+    module docstring), each key's difference quotient is heavy-tailed, and a wide step
+    averages many of its jumps (at eps = 0.05 the 8-key mean was still dominated by the
+    few keys that caught one)."""
+    d = (ad - fd)[:, :, cols]
+    mean_d = d.mean(0)
+    se = d.std(0, ddof=1) / np.sqrt(K_KEYS)
+    mean_fd = fd.mean(0)[:, cols]
+    bound = 5 * se + 0.03 * np.abs(mean_fd) + 1e-3 * np.max(np.abs(fd.mean(0)))
+    z = mean_d / se
+    assert np.all(np.abs(mean_d) <= bound), (
+        f"{name}: mean AD - FD over {K_KEYS} keys exceeds the bound at (channel, parameter) "
+        f"{np.argwhere(np.abs(mean_d) > bound).tolist()} (columns {cols}):\nAD {ad.mean(0)[:, cols]}\n"
+        f"FD {mean_fd}\nz {z}")
+
+
+@pytest.mark.parametrize("name", [p[0] for p in MILK_POINTS])
+def test_milk_gradients_are_derivatives_of_the_expected_image(name):
+    """log sigma_a and log sigma_s (per channel), g and ior of milk: the mean over K = 24
+    keys of jvp (all 8 directions at once, jax.jacfwd) of the image sum per channel equals
+    the mean of same-key central differences at eps = 0.2 (`_assert_expected`),
+    at an ordinary point (whole milk), reduced albedo near 1 and an optically thin
+    sphere."""
+    ad, fd = _jacobians(name)
+    assert np.all(np.isfinite(ad))
+    _assert_expected(name, ad, fd, list(range(8)))
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "render/_bssrdf.py samples radii and scattering distances from the current (detached) "
+    "coefficients, so under a fixed key the samples move with sigma_a and the render is not "
+    "smooth in it: same-key FD != AD (tens of per cent on the image sum; e.g. -1.39 vs -0.77 "
+    "on 12x12 px, 4 spp, 16 sss). Passes once "
+    "the render can freeze its sampling coefficients during a fit."))
+def test_milk_sigma_a_fixed_key_render_is_smooth():
+    """Per key, jvp of the image w.r.t. log sigma_a equals the same-key central
+    difference at eps = sqrt(eps64) to 1e-4 relative (what holds for light radiance)."""
+    scene = _milk_scene()
+    x0, key = _milk_x(scene), jax.random.key(0)
+    t = jnp.zeros(8, F64).at[0:3].set(x0[0:3])  # d/d log sigma_a, all channels
+    _, dy = _jvp(_set_milk, scene, key, x0, t)
+    fd = _central(lambda x: _value(_set_milk, scene, key, x), x0, t, EPS)
+    np.testing.assert_allclose(np.asarray(dy), np.asarray(fd), rtol=1e-4)
+
+
+# --- finite gradients wherever the value is finite --------------------------------------
+
+EXTREMES = [
+    # (label, milk overrides)
+    ("sigma_a_1e-9", {"sigma_a": [1e-9, 1e-9, 1e-9]}),
+    ("sigma_a_0", {"sigma_a": [0.0, 0.0, 0.0]}),
+    ("thin_sigma_s_1e-4", {"sigma_a": [1e-3, 1e-3, 1e-3], "sigma_s": [1e-4, 1e-4, 1e-4]}),
+    ("forward_g_0.95", {"g": 0.95}),
+    ("backward_g_-0.9", {"g": -0.9}),
+    ("index_matched_ior_1", {"ior": 1.0}),
+    ("ior_1_plus_1e-9", {"ior": 1.0 + 1e-9}),
+    ("dense_sigma_s_1e3", {"sigma_s": [1e3, 1e3, 1e3]}),
+]
+
+
+@pytest.mark.parametrize("label,over", EXTREMES, ids=[e[0] for e in EXTREMES])
+def test_gradient_is_finite_wherever_the_value_is(label, over):
+    """Forward-mode derivatives (jacfwd) w.r.t. sigma_a, sigma_s, g and ior of milk are
+    finite at extreme values where the image is finite (checked on the channel sums: one
+    NaN or infinite pixel derivative makes its sum non-finite)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*optically thin.*")
+        scene = _milk_scene(**over)
+    x0, key = _milk_x(scene), jax.random.key(1)
+    y = _milk_sum(scene, key, x0)
+    J = _milk_sum_jac(scene, key, x0)
+    assert np.all(np.isfinite(np.asarray(y)))
+    bad = np.argwhere(~np.isfinite(np.asarray(J)))
+    assert bad.size == 0, f"{label}: non-finite jvp at (channel, param) {bad.tolist()}"
+
+
+@pytest.mark.slow
+def test_reverse_gradient_is_finite_wherever_the_value_is():
+    """The same extremes in reverse mode (jax.grad of a weighted channel sum); it also
+    equals the forward Jacobian contracted with the weights, to 1e-9."""
+    w = jnp.array([0.3, 0.5, 0.2], F64)
+    for label, over in EXTREMES:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*optically thin.*")
+            scene = _milk_scene(**over)
+        x0, key = _milk_x(scene), jax.random.key(1)
+        g = np.asarray(_milk_sum_grad(scene, key, x0, w))
+        assert np.all(np.isfinite(g)), f"{label}: non-finite grad {g}"
+        J = np.asarray(_milk_sum_jac(scene, key, x0))
+        np.testing.assert_allclose(g, np.asarray(w) @ J, rtol=1e-9, atol=1e-12 * np.max(np.abs(g)), err_msg=label)
