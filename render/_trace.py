@@ -126,13 +126,10 @@ def _part_of(scene: Scene, slot: int, p: np.ndarray, n: np.ndarray) -> str:
     return "top cap" if c > 0.5 else "bottom cap" if c < -0.5 else "side"
 
 
-def _names(scene: Scene):
-    """(material name per slot, file index per slot, material name per medium)."""
+def _media_names(scene: Scene) -> list[str]:
+    """The material name of each medium solid, in media order."""
     lay = layout(scene.structure)
-    shapes = scene.structure.shapes
-    mat = [shapes[int(lay.file_index[s])].material for s in range(lay.n_slots)]
-    media = [mat[int(s)] for s in lay.media]
-    return mat, media
+    return [scene.structure.shapes[int(lay.file_index[int(s)])].material for s in lay.media]
 
 
 def camera_sample_ray(scene: Scene, x: int, y: int, sample: Optional[int] = None):
@@ -186,7 +183,7 @@ def trace_ray(scene: Scene, origin, direction, *, threshold: float = 1e-3, max_s
     dt = scene.dtype
     lay = layout(scene.structure)
     S = lay.n_slots
-    mat, media = _names(scene)
+    media = _media_names(scene)
     root = _start(scene, jnp.asarray(origin, dt), jnp.asarray(direction, dt))
     segs: list[Segment] = []
     queue = [(root, -1, "camera", np.ones(3))]
