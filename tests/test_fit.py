@@ -377,6 +377,35 @@ def test_fit_api_smoke(milk12, skim_target12):
     assert "sigma_a" in res.summary() and res.as_dict()["num_steps"] == res.num_steps
 
 
+def test_masked_out_pixels_do_not_count(milk12, skim_target12):
+    """With a mask, garbage outside it changes nothing: the fit equals the one on the
+    clean target to the last bit (same compiled solve as the smoke test)."""
+    scene = render.load_scene(milk12, dtype=F32)
+    mask = np.zeros((12, 12), bool)
+    mask[:, :7] = True
+    dirty = skim_target12.copy()
+    dirty[:, 7:] = 50.0
+    a = fit.fit_materials(scene, skim_target12, "milk", mask=mask, max_steps=FAST_STEPS)
+    b = fit.fit_materials(scene, dirty, "milk", mask=mask, max_steps=FAST_STEPS)
+    np.testing.assert_array_equal(a.materials["milk"].sigma_a, b.materials["milk"].sigma_a)
+    np.testing.assert_array_equal(a.loss_history, b.loss_history)
+    full = fit.fit_materials(scene, skim_target12, "milk", max_steps=FAST_STEPS)
+    assert not np.array_equal(full.materials["milk"].sigma_a, a.materials["milk"].sigma_a)
+
+
+def test_exposure_per_target(milk12, skim_target12):
+    """Two targets of the same scene, the second at half the light: with fit_exposure the
+    two exposures differ by exactly that factor (each is the least-squares scale of the
+    same model image onto its target) and the coefficients are shared."""
+    scene = render.load_scene(milk12, dtype=F32)
+    res = fit.fit_materials(scene, [skim_target12, 0.5 * skim_target12], "milk", fit_exposure=True,
+                            max_steps=FAST_STEPS)
+    e = res.exposure
+    assert e.shape == (2,) and np.all(res.exposure_err > 0)
+    np.testing.assert_allclose(e[1] / e[0], 0.5, rtol=1e-4)
+    assert len(res.images) == 2 and res.param_names[:2] == ("log_exposure[0]", "log_exposure[1]")
+
+
 def test_cli_fit_writes_a_loadable_toml_and_the_report(milk12, skim_target12, tmp_path, capsys):
     """`glassmilk fit` end to end (the configuration of the smoke test, so nothing new is
     compiled): prints the coefficients with errors, writes fitted.toml whose table loads
