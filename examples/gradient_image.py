@@ -2,9 +2,11 @@
 d L / d sigma_a[R], on examples/scenes/milk_sphere.toml, by forward-mode autodiff
 (one jax.jvp through the whole render, common random numbers).
 
-Raising red absorption darkens the red channel, most where light has travelled far
-through the milk (the side away from the lamp and the rim): a signed map, mostly
-negative. Green and blue do not depend on red sigma_a (their derivative is exactly 0).
+Raising red absorption darkens the red channel everywhere on the milk (the derivative
+is negative or 0), most in absolute terms on the lit side towards the lamp, where most
+light leaves. Green and blue do not depend on red sigma_a (their derivative is exactly
+0). The colour range is set by the 99th percentile of |derivative| (a few noisy pixels
+go beyond it).
 The derivative is that of the expected image with the BSSRDF samples held fixed (sheet
 sec. 3.4 rule (a)); see docs/fitting.md.
 
@@ -62,7 +64,7 @@ def main(argv=None):
     write_image(exr, d)
     write_image(render_png, img)
     log_d = d[..., 0] * float(sa[0])  # d L_R / d log sigma_a[R]
-    lim = float(np.max(np.abs(log_d))) or 1.0
+    lim = float(np.percentile(np.abs(log_d), 99)) or float(np.max(np.abs(log_d))) or 1.0
 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
