@@ -406,6 +406,24 @@ def test_exposure_per_target(milk12, skim_target12):
     assert len(res.images) == 2 and res.param_names[:2] == ("log_exposure[0]", "log_exposure[1]")
 
 
+@pytest.mark.slow
+def test_bfgs_robust_loss_with_a_coarse_stage(milk12, skim_target12):
+    """solver="bfgs" with the Huber loss and a two-stage schedule (1/2 resolution, then
+    full): each stage is recorded with its size, the history is labelled by stage, the
+    robust loss falls within the coarse stage, standard errors are finite. (Slow: two
+    more compilations, about 45 s.)"""
+    scene = render.load_scene(milk12, dtype=F32)
+    res = fit.fit_materials(scene, skim_target12, "milk", solver="bfgs", loss="huber", schedule=["2:8", "1"],
+                            max_steps=4)
+    assert [(st.width, st.height, st.spp) for st in res.stages] == [(6, 6, 8), (12, 12, 4)]
+    st = res.history_stage
+    assert set(st.tolist()) == {0, 1} and np.all(np.diff(st) >= 0)
+    h0 = res.loss_history[st == 0]
+    assert h0[-1] < h0[0]
+    assert res.num_steps == sum(s.num_steps for s in res.stages)
+    assert np.all(np.isfinite(res.materials["milk"].sigma_s_err)) and res.loss == "huber"
+
+
 def test_cli_fit_writes_a_loadable_toml_and_the_report(milk12, skim_target12, tmp_path, capsys):
     """`glassmilk fit` end to end (the configuration of the smoke test, so nothing new is
     compiled): prints the coefficients with errors, writes fitted.toml whose table loads
