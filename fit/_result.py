@@ -75,7 +75,8 @@ class FitResult:
       success), `num_steps` (total solver steps), `stages` (`StageInfo` per stage).
     - `covariance`: covariance of the log-parameters (P, P), `param_names` their names;
       from the Gauss-Newton Hessian at the solution, (J^T J)^-1 s^2 with
-      s^2 = sum r^2 / (n - P) over the n used residuals.
+      s^2 = sum r^2 / (n - P) over the n informative residuals (inside the mask, and
+      depending on the unknowns or not zero).
     - `images`: the final model image of every target (H, W, 3), linear; `targets`,
       `masks`: what was fitted (at the last stage's resolution).
     - `rel_rmse`: relative RMSE of the fit per target over its mask,

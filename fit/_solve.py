@@ -267,7 +267,8 @@ def fit_materials(
 
     **Returns:** a `FitResult`. Standard errors come from the Gauss-Newton Hessian of the
     last stage, (J^T J)^-1 times the residual variance, propagated from the
-    log-parameters to 1/mm (delta method: err(sigma) = sigma err(log sigma)).
+    log-parameters to 1/mm (delta method: err(sigma) = sigma err(log sigma)); n counts the
+    residuals inside the mask that depend on the unknowns or are not zero.
 
     **Raises:** `FitError` (a ValueError) for bad targets, masks, materials or options;
     `render.ImageError` for unreadable image files.
@@ -327,7 +328,7 @@ def fit_materials(
         elapsed = time.perf_counter() - t0
         y = value
         res = np.asarray(res, np.float64)
-        final_loss = float(scalar_loss(value, (args, loss, float(loss_scale)))) if solver == "bfgs" else 0.5 * float(res @ res)
+        final_loss = float(np.sum(np.asarray(LOSSES[loss](res, float(loss_scale))))) if solver == "bfgs" else 0.5 * float(res @ res)
         # loss after step k = the last accepted loss seen by step k + 1; the first step sees the start
         rows = rec.rows
         hist = ([rows[0][0]] if rows else []) + [r[1] for r in rows[1:]] + [final_loss]
@@ -347,7 +348,10 @@ def fit_materials(
     flat, _ = ravel_pytree(y)
     P = flat.shape[0]
     used = np.concatenate([np.repeat(m.ravel(), 3) for m in s_masks])
-    n_used = int(used.sum())
+    # residuals that carry information: inside the masks, and depending on the unknowns or
+    # not fitted exactly (a background pixel that the model reproduces whatever the
+    # parameters adds no degree of freedom to the residual variance)
+    n_used = int(np.sum(used & (np.any(jac != 0, axis=1) | (res != 0))))
     dof = max(n_used - P, 1)
     s2 = float(res @ res) / dof
     cov = s2 * np.linalg.pinv(jac.T @ jac)

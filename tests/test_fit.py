@@ -135,7 +135,7 @@ def test_noisy_target_within_four_standard_errors(milk16):
     """A target from another seed (independent noise, 16 spp): every fitted coefficient
     lies within 4 standard errors of the truth, the errors being the Gauss-Newton ones
     scaled by the residual variance (which is the two renders' noise). Measured: z within
-    [-0.7, 2.6]; the standard errors are 9-18% on sigma_a (skim milk's sigma_a and
+    [-0.4, 1.6]; the standard errors are 14-29% on sigma_a (skim milk's sigma_a and
     sigma_s are nearly degenerate in this small image)."""
     scene = render.load_scene(milk16, dtype=F32)
     truth = scene.with_material("milk", sigma_a=SKIM.sigma_a, sigma_s=SKIM.sigma_s)
@@ -189,7 +189,7 @@ def test_fit_to_the_mitsuba_volumetric_reference():
     volumetric reference moves sigma_a to about half the measured value and sigma_s' down
     by 2-30%, and leaves a relative RMSE of 0.148 (0.152 at the measured coefficients;
     both include our own noise at this setting). Tolerances: the recorded ratios +- 0.05
-    (sigma_s') and +- 0.15 (sigma_a, whose standard error is 13-45%), the RMSE + 0.005."""
+    (sigma_s') and +- 0.15 (sigma_a, whose standard error is 22-75%), the RMSE + 0.005."""
     ref = read_image(os.path.join(HERE, "data", "milk_sphere_volpath_x8.exr"))
     scene = render.load_scene(os.path.join(SCENES, "milk_sphere.toml"), dtype=F32, spp=16, sss_samples=32)
     scene = scene.with_camera(width=scene.camera.width // 8, height=scene.camera.height // 8)
