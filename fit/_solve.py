@@ -174,7 +174,9 @@ def _stage_inputs(scenes, targets, masks, stage: Stage, names):
     if not isinstance(k, int) or k < 1:
         raise FitError(f"schedule: the downsampling factor must be a positive integer, got {k!r}")
     out_s, out_t, out_m = [], [], []
+    done: dict[int, Scene] = {}  # the same scene for several targets stays one object (rendered once)
     for scene, tgt, m, name in zip(scenes, targets, masks, names):
+        original = scene
         w, h = scene.camera.width, scene.camera.height
         if w % k or h % k:
             raise FitError(f"schedule: downsampling by {k} needs the image size to be a multiple of {k}, "
@@ -187,10 +189,12 @@ def _stage_inputs(scenes, targets, masks, stage: Stage, names):
                 raise FitError(f"schedule: {e}") from None
         if k > 1:
             scene = scene.with_camera(width=w // k, height=h // k)
+        scene = done.setdefault(id(original), scene)
+        if k > 1:
             tgt = block_average(tgt, k)
             m = _block_min(m, k)
             if not m.any():
-                raise FitError(f"schedule: at 1/{k} resolution no 'k x k' block of {name} lies wholly inside the mask")
+                raise FitError(f"schedule: at 1/{k} resolution no {k}x{k} block of {name} lies wholly inside the mask")
         out_s.append(scene)
         out_t.append(tgt)
         out_m.append(m)
@@ -304,7 +308,8 @@ def fit_materials(
     for t, m, n in zip(tgts, masks, tnames):
         if not t[m].max() > 0:
             raise FitError(f"{n}: the target is black everywhere inside the mask")
-    keys = [key if key is not None else jax.random.key(s.settings.seed) for s in scenes]
+    seed_keys: dict[int, jax.Array] = {}  # one key object per distinct scene, so repeats render once
+    keys = [key if key is not None else seed_keys.setdefault(id(s), jax.random.key(s.settings.seed)) for s in scenes]
     stages = [Stage() if s is None else Stage.parse(s) if isinstance(s, str) else s for s in (schedule or [None])]
     if not stages:
         raise FitError("schedule: give at least one stage")
