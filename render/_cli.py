@@ -196,14 +196,53 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
     return parser, sub
 
 
+def _stdout_gone(known: bool = False) -> bool:
+    """Flush stdout; if its reader has gone away (a closed pipe: ``glassmilk ... | head``;
+    ``known``: a write already failed), point stdout at /dev/null so that no later write
+    and not the interpreter's own flush at exit fail again (the recipe of the Python
+    docs' note on SIGPIPE), and return True."""
+    if not known:
+        try:
+            sys.stdout.flush()
+            return False
+        except BrokenPipeError:
+            pass
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # stdout without a file descriptor (replaced in-process)
+        pass
+    return True
+
+
 def run(parser: argparse.ArgumentParser, argv=None) -> int:
-    """Parse argv and run the chosen subcommand with the exit-status contract."""
-    args = parser.parse_args(argv)
+    """Parse argv and run the chosen subcommand with the exit-status contract: 0 on
+    success, 2 on bad input (one line on stderr), 1 on an internal error (traceback), 130
+    after Ctrl-C (SIGINT; one line, nothing written after it), and 141 (128 + SIGPIPE, the
+    status a shell reports for a command killed by SIGPIPE) when stdout is a pipe whose
+    reader has gone away: quietly, with no message. Outputs written before that (the
+    image, whose "wrote ..." line is printed after it) stay.
+
+    Ctrl-C during compilation or the compiled render is handled when XLA's call returns:
+    Python raises KeyboardInterrupt in the main thread between bytecodes only."""
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit:  # --help / --version printed, or a usage error
+        if _stdout_gone():
+            return 141
+        raise
     from ._image_io import ImageError
     from ._loader import SceneError
 
     try:
-        return int(args.func(args) or 0)
+        status = int(args.func(args) or 0)
+        if _stdout_gone():  # a closed pipe shows here when stdout is buffered, not at exit
+            return 141
+        return status
+    except BrokenPipeError:  # a print to a closed stdout (unbuffered, or a full buffer)
+        _stdout_gone(known=True)
+        return 141
     except (SceneError, ImageError, UsageError) as e:
         print(f"glassmilk {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -1,0 +1,188 @@
+"""The command line under signals: Ctrl-C (SIGINT) during a render and a closed stdout
+(SIGPIPE / BrokenPipeError), run as real subprocesses of `python -m fit._cli` (the
+`glassmilk` console script's module).
+
+SIGINT and XLA: Python runs its signal handlers only in the main thread between
+bytecodes, and the main thread is inside XLA (compiling, or waiting for the compiled
+render) for nearly the whole run, so the KeyboardInterrupt is raised when that call
+returns, not when the signal arrives. What these tests pin down is that it is handled
+then: status 130, one line on stderr, and no output written (or an existing one left as
+it was) even though the render finished in the meantime. An interrupt that lands inside
+the write itself is covered in-process below (the temp file is removed, the target is
+untouched).
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from fit._cli import main
+from render import _image_io
+
+HERE = os.path.dirname(__file__)
+GLASS = os.path.abspath(os.path.join(HERE, "..", "examples", "scenes", "glass_sphere.toml"))
+
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+
+
+def _cli(*args) -> list[str]:
+    return [sys.executable, "-m", "fit._cli", *args]
+
+
+def _tiny_scene(tmp_path) -> str:
+    """glass_sphere at 8x6: compiles in a few seconds, renders at once."""
+    with open(GLASS) as f:
+        text = f.read()
+    text = text.replace("width = 256", "width = 8").replace("height = 192", "height = 6")
+    assert "width = 8" in text and "height = 6" in text
+    path = tmp_path / "tiny.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def _leftovers(directory) -> list[str]:
+    return [p for p in os.listdir(directory) if ".tmp-" in p]
+
+
+def _env(buffered: bool = False) -> dict:
+    env = dict(os.environ)
+    env.pop("PYTHONUNBUFFERED", None)
+    if not buffered:
+        env["PYTHONUNBUFFERED"] = "1"  # a closed pipe fails at the print itself
+    return env
+
+
+def _interrupt_when(out, needle: str, timeout: float = 120.0):
+    """Start `glassmilk render GLASS -o out` (64 spp in chunks of 16384 rays: 192 chunks,
+    seconds of rendering after the first), wait for a stderr line containing `needle`,
+    send SIGINT, and return (status, stdout, stderr)."""
+    cmd = _cli("render", GLASS, "-o", str(out), "--spp", "64", "--chunk-size", "16384")
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()) as proc:
+        lines: list[str] = []
+        found: list[str] = []
+        seen = threading.Event()
+
+        def read_stderr():
+            for line in proc.stderr:
+                lines.append(line)
+                if needle in line and not found:
+                    found.append(line)
+                    seen.set()
+            seen.set()  # EOF: the process ended before the line came
+
+        reader = threading.Thread(target=read_stderr, daemon=True)
+        reader.start()
+        try:
+            if not seen.wait(timeout) or not found:
+                pytest.fail(f"no {needle!r} line within {timeout} s; stderr so far:\n{''.join(lines)}")
+            proc.send_signal(signal.SIGINT)
+            stdout = proc.stdout.read()
+            proc.wait(timeout)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            reader.join(10)
+    return proc.returncode, stdout, "".join(lines)
+
+
+def _assert_interrupted(rc, stdout, stderr):
+    assert rc == 130, f"status {rc}; stderr:\n{stderr}"
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
+    messages = [line for line in stderr.splitlines() if "interrupted" in line]
+    assert messages == ["glassmilk render: interrupted"], stderr
+    assert stderr.splitlines()[-1] == "glassmilk render: interrupted", stderr
+    assert "wrote" not in stdout, stdout
+
+
+@pytest.mark.parametrize("stage, needle", [
+    ("rendering", "chunk "),  # the first progress line: the compiled render is running
+    ("tracing", "spp 64"),  # the header line, printed just before the render is traced
+])                            # (Python: the KeyboardInterrupt comes at once) and compiled
+def test_sigint_exits_130_and_writes_nothing(tmp_path, stage, needle):
+    out = tmp_path / "glass.png"
+    rc, stdout, stderr = _interrupt_when(out, needle)
+    _assert_interrupted(rc, stdout, stderr)
+    assert not out.exists()
+    assert not _leftovers(tmp_path), os.listdir(tmp_path)
+
+
+def test_sigint_leaves_an_existing_output_untouched(tmp_path):
+    out = tmp_path / "glass.exr"
+    old = b"an older render, byte for byte\n" * 100
+    out.write_bytes(old)
+    mtime = out.stat().st_mtime_ns
+    rc, stdout, stderr = _interrupt_when(out, "chunk ")
+    _assert_interrupted(rc, stdout, stderr)
+    assert out.read_bytes() == old and out.stat().st_mtime_ns == mtime
+    assert os.listdir(tmp_path) == ["glass.exr"]
+
+
+def test_interrupt_inside_the_write_removes_the_temp_file(tmp_path, capsys, monkeypatch):
+    """Ctrl-C while OpenImageIO is writing (the KeyboardInterrupt comes when its call
+    returns): the half-written temp file goes, the old image stays, status 130."""
+    scene = _tiny_scene(tmp_path)
+    out = tmp_path / "tiny.png"
+    old = b"previous image bytes"
+    out.write_bytes(old)
+    calls = []
+
+    def half_write(tmp, spec, pixels):
+        calls.append(tmp)
+        with open(tmp, "wb") as f:
+            f.write(b"\x89PNG truncated")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(_image_io, "_write_oiio", half_write)
+    assert main(["render", scene, "-o", str(out), "-q", "--spp", "1"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "glassmilk render: interrupted" and "Traceback" not in err
+    assert calls and os.path.dirname(calls[0]) == str(tmp_path)  # the temp file was next to the target
+    assert out.read_bytes() == old
+    assert sorted(os.listdir(tmp_path)) == ["tiny.png", "tiny.toml"]
+
+
+def _closed_stdout(cmd, buffered: bool, timeout: float = 120.0):
+    """Run cmd with stdout a pipe whose read end is closed at once (`cmd | head -c 0`):
+    the child's first write to stdout, or its flush, gets EPIPE. (status, stderr)."""
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(buffered)) as proc:
+        proc.stdout.close()
+        try:
+            _, err = proc.communicate(timeout=timeout)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return proc.returncode, err.decode()
+
+
+def _assert_quiet(err):
+    for needle in ("Traceback", "BrokenPipeError", "Exception ignored", "internal error"):
+        assert needle not in err, err
+
+
+@pytest.mark.parametrize("buffered", [False, True], ids=["unbuffered", "buffered"])
+def test_closed_stdout_is_quiet_and_exits_141(tmp_path, buffered):
+    """`glassmilk render ... | head -c 0`: the reader is gone before "wrote ..." is printed."""
+    scene = _tiny_scene(tmp_path)
+    out = tmp_path / "tiny.png"
+    rc, err = _closed_stdout(_cli("render", scene, "-o", str(out), "-q", "--spp", "1"), buffered)
+    _assert_quiet(err)
+    assert err == "", err
+    assert rc == 141, f"status {rc}; stderr:\n{err}"
+    assert out.exists()  # the image was written before the message that failed
+    assert not _leftovers(tmp_path)
+
+
+@pytest.mark.parametrize("buffered", [False, True], ids=["unbuffered", "buffered"])
+def test_closed_stdout_during_help_is_quiet(buffered):
+    """argparse prints --help before any subcommand runs: quiet too. (Unbuffered, argparse
+    itself swallows the failed write and exits 0; buffered, the flush fails: 141.)"""
+    rc, err = _closed_stdout(_cli("render", "--help"), buffered, timeout=60)
+    _assert_quiet(err)
+    assert rc == (141 if buffered else 0), f"status {rc}; stderr:\n{err}"
