@@ -26,6 +26,8 @@ the lower-index side of its interface), see `_lights.transmittance`.
 
 Sampling uses stop-gradient coefficients for both the sample positions and their pdf
 (rule (a), formula sheet sec. 3.4), so derivatives flow through R_d, S^(1) and F_t only.
+Those coefficients are the material's current ones, or a frozen copy
+(`Scene.with_frozen_sampling`), which makes a fixed-key render smooth in them.
 """
 
 from __future__ import annotations
@@ -52,6 +54,14 @@ def _material(scene: Scene, slot):
     tr = scene.translucent
     mi = jnp.clip(lookup(lay.mindex, slot, 0), 0, tr.ior.shape[0] - 1)
     return mi, tr.sigma_a[mi], tr.sigma_s[mi], tr.g[mi], tr.ior[mi], tr.mm_per_unit[mi]
+
+
+def _sampling_coeffs(scene: Scene, mi, n_out):
+    """(sigma_a, sigma_s, g, eta) that BSSRDF sampling draws from: the material's own, or
+    the frozen copy (`Scene.with_frozen_sampling`); never differentiated."""
+    tab = scene.frozen_sampling if scene.frozen_sampling is not None else scene.translucent
+    sg = jax.lax.stop_gradient
+    return sg(tab.sigma_a[mi]), sg(tab.sigma_s[mi]), sg(tab.g[mi]), sg(tab.ior[mi] / n_out)
 
 
 def _outside_media(scene: Scene, p, slot):
@@ -130,13 +140,12 @@ def diffusion(scene: Scene, table, ev, seed, pid):
     dt = scene.dtype
     N = scene.settings.sss_samples
     K = n_random_lights(scene)
-    _, sa, ss, g, ior, mm = _material(scene, ev.slot)
+    mi, sa, ss, g, ior, mm = _material(scene, ev.slot)
     n_out, _ = _media.current(table, ev.inside)
     eta = ior / n_out
     cos_o = jnp.clip(dot(ev.wo, ev.n), 0, 1)
     ft_o = dipole.fresnel_transmittance(cos_o, eta)
-    sg = jax.lax.stop_gradient
-    coeffs_sg = (sg(sa), sg(ss), sg(g), sg(eta))
+    coeffs_sg = _sampling_coeffs(scene, mi, n_out)
     dims = DIM_BSSRDF + jnp.arange(N * (6 + 2 * K))
     u = uniform(seed, pid, dims, dt).reshape(N, 6 + 2 * K)
 
@@ -165,8 +174,8 @@ def single(scene: Scene, table, ev, seed, pid):
     _, cos_t, _ = dipole.fresnel_dielectric(cos_o, eta)
     w_t = normalize(-ev.wo / eta + (cos_o / eta - cos_t) * ev.n)  # refracted view ray, inwards
     sigma_t = sa + ss
-    sg = jax.lax.stop_gradient
-    st_sg = sg(sigma_t)
+    sa_sg, ss_sg, _, _ = _sampling_coeffs(scene, mi, n_out)
+    st_sg = sa_sg + ss_sg
     # how far the refracted view ray runs inside before leaving the object
     t0v, t1v, _, _ = all_hits(scene, ev.p, w_t)
     t_view = jnp.where(t1v[ev.slot] > 0, t1v[ev.slot], 0.0)

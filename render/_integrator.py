@@ -101,7 +101,9 @@ class Interaction(NamedTuple):
     L: jnp.ndarray  # (3,) radiance gathered so far (emitters, environment)
     r: Path  # reflection, mirror bounce or pass-through; thr carries F_r (tree weight)
     t: Path  # refraction at a dielectric interface; thr carries F_t
-    R: jnp.ndarray  # probability of `r` when one branch is drawn (1 where no choice)
+    R: jnp.ndarray  # probability of `r` when one branch is drawn (1 where no choice); the
+    #                 Fresnel reflectance, or at translucent surfaces with frozen sampling
+    #                 the frozen one (the branch weights carry the actual F_r, F_t)
     branch: jnp.ndarray  # a Fresnel choice happens here (dielectric or translucent)
     ev: Event  # the terminal event, weight = throughput on arrival
     ev_diffuse: jnp.ndarray  # the path ends here on a diffuse surface
@@ -172,7 +174,16 @@ def interact(scene: Scene, table: _media.MediaTable, st: Path) -> Interaction:
               depth=st.depth + 1, alive=t_alive, L=jnp.zeros_like(L))
     kind = jnp.where(mtype == 0, 1, 2).astype(jnp.int32)
     ev = Event(kind, p, n, -st.d, hit.slot, thr, st.inside)
-    return Interaction(L, r, tt, jnp.where(is_diel | is_tr, R, 1.0), is_diel | is_tr, ev, is_diff, is_tr)
+    R_choice = R
+    if scene.frozen_sampling is not None and scene.structure.has("translucent"):
+        # the reflect-or-enter choice at a translucent surface is sampling too: with frozen
+        # sampling it follows the frozen ior, so the fixed-key image is smooth in the ior
+        fz = scene.frozen_sampling
+        mi = jnp.clip(lookup(lay.mindex, s, 0), 0, fz.ior.shape[0] - 1)
+        sg = jax.lax.stop_gradient
+        R_f, _, _ = dipole.fresnel_dielectric(jnp.abs(cos_dn), sg(fz.ior[mi] / n1))
+        R_choice = jnp.where(is_tr, R_f, R)
+    return Interaction(L, r, tt, jnp.where(is_diel | is_tr, R_choice, 1.0), is_diel | is_tr, ev, is_diff, is_tr)
 
 
 def _random_step(scene: Scene, table: _media.MediaTable, st: Path, ev: Event, seed, pid, b):

@@ -15,6 +15,7 @@ import dataclasses
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -193,6 +194,9 @@ class Scene(eqx.Module):
     settings: RenderSettings = eqx.field(static=True)
     has_environment: bool = eqx.field(static=True, default=False)
     source: str = eqx.field(static=True, default="<dict>")
+    # the translucent table that BSSRDF sampling uses instead of `translucent` (None:
+    # sample from the current coefficients); see `with_frozen_sampling`
+    frozen_sampling: Translucent | None = None
 
     # -- convenience for scripts -------------------------------------------------------
     def with_settings(self, **changes) -> "Scene":
@@ -215,6 +219,22 @@ class Scene(eqx.Module):
         if static:
             cam = Camera(cam.eye, cam.look_at, cam.up, cam.fov, static.get("width", cam.width), static.get("height", cam.height))
         return eqx.tree_at(lambda s: s.camera, self, cam)
+
+    def with_frozen_sampling(self, freeze: bool = True) -> "Scene":
+        """A copy whose BSSRDF sampling (probe radii, their pdf, single-scattering
+        distances) uses the translucent coefficients as they are now, held fixed
+        (``freeze=False`` undoes it).
+
+        Sampling never carries a gradient, but by default it follows the current
+        coefficients, so under a fixed key the sample positions move when sigma_a,
+        sigma_s, g or ior change and the image is only piecewise smooth in them. With
+        frozen sampling the samples stay put and the image is a smooth function of the
+        coefficients (the estimator stays unbiased: sample and pdf come from the same
+        frozen profile); what a fit needs. Changing coefficients with `with_material`
+        afterwards leaves the frozen copy as it was."""
+        if not freeze:
+            return _replace_static(self, frozen_sampling=None)
+        return _replace_static(self, frozen_sampling=jax.tree_util.tree_map(jax.lax.stop_gradient, self.translucent))
 
     def material_params(self, name: str) -> dict[str, Array]:
         """The numeric parameters of material `name` as a dict of arrays."""

@@ -15,8 +15,9 @@ Two kinds of scene parameter behave differently under a fixed key:
   staircase whose steps have the wrong slope, compensated by rare jumps). These are
   checked in expectation: the mean of AD over 24 keys against the mean of same-key
   central differences at a wide eps, within 5 standard errors of the paired difference
-  plus a stated O(eps^2) allowance. The per-key check is kept as a strict xfail (slow)
-  that flips when the render can freeze its sampling coefficients.
+  plus a stated O(eps^2) allowance. With `Scene.with_frozen_sampling` (what the fitter
+  uses) the samples no longer move, and the fixed-key render is smooth: then AD equals
+  the same-key finite difference pixel by pixel, as for light radiance.
 
 Step sizes follow optimistix tests/helpers.py: eps = sqrt(float64 eps) * scale for the
 smooth checks.
@@ -76,11 +77,12 @@ def _grad(setter, scene, key, x, w):
     return jax.grad(lambda x: jnp.sum(w * render.render(setter(scene, x), key)))(x)
 
 
-def _check_fwd_rev(setter, scene, key, x, t, *, rtol, atol_frac, key_weights=0, reverse=True):
+def _check_fwd_rev(setter, scene, key, x, t, *, rtol, atol_frac, key_weights=0, reverse=True, eps=None):
     """Compares jvp of the image w.r.t. x along t with the central difference per pixel,
     and grad of <w, image> (w fixed random weights) dotted with t with the difference of
-    <w, image>. Tolerance: |AD - FD| <= rtol |FD| + atol_frac max|FD|."""
-    eps = EPS * max(1.0, float(jnp.max(jnp.abs(x))))
+    <w, image>. Tolerance: |AD - FD| <= rtol |FD| + atol_frac max|FD|. Default step
+    sqrt(eps64) * max(1, |x|)."""
+    eps = EPS * max(1.0, float(jnp.max(jnp.abs(x)))) if eps is None else eps
     y, dy = _jvp(setter, scene, key, x, t)
     fd = _central(lambda x: _value(setter, scene, key, x), x, t, eps)
     dy, fd = np.asarray(dy), np.asarray(fd)
@@ -311,22 +313,73 @@ def test_milk_gradients_are_derivatives_of_the_expected_image(name):
     _assert_expected(name, ad, fd, list(range(8)))
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "render/_bssrdf.py samples radii and scattering distances from the current (detached) "
-    "coefficients, so under a fixed key the samples move with sigma_a and the render is not "
-    "smooth in it: same-key FD != AD (tens of per cent on the image sum; e.g. -1.39 vs -0.77 "
-    "on 12x12 px, 4 spp, 16 sss). Passes once "
-    "the render can freeze its sampling coefficients during a fit."))
-def test_milk_sigma_a_fixed_key_render_is_smooth():
-    """Per key, jvp of the image w.r.t. log sigma_a equals the same-key central
-    difference at eps = sqrt(eps64) to 1e-4 relative (what holds for light radiance)."""
+@pytest.mark.parametrize("name", [p[0] for p in MILK_POINTS])
+def test_milk_gradients_with_frozen_sampling_match_same_key_differences(name):
+    """With frozen sampling (`Scene.with_frozen_sampling`) the fixed-key render is a
+    smooth function of the milk coefficients: per key and per pixel, jvp along log
+    sigma_a, log sigma_s (all channels at once), g and ior equals the same-key central
+    difference to 1e-5 relative + 1e-7 of the largest entry (step 1e-5: balances the
+    O(eps^2) truncation against rounding, since the albedo-near-1 image depends on log
+    sigma_a only at 1e-3 of its size), and
+    reverse mode agrees with forward mode, at the ordinary point and both extremes."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*optically thin.*")
+        scene = _milk_scene(**dict(MILK_POINTS)[name]).with_frozen_sampling()
+    x0 = _milk_x(scene)
+    x0 = jnp.concatenate([jnp.log(x0[:6]), x0[6:]])
+    unit = jnp.eye(8, dtype=F64)
+    for i, t in enumerate((unit[0] + unit[1] + unit[2], unit[3] + unit[4] + unit[5], unit[6], unit[7])):
+        _check_fwd_rev(_set_milk_log, scene, jax.random.key(0), x0, t, rtol=1e-5, atol_frac=1e-7, reverse=i == 0,
+                       eps=1e-5)
+
+
+def _set_milk_log(scene, x):
+    """x = [log sigma_a (3), log sigma_s (3), g, ior] of milk."""
+    return scene.with_material("milk", sigma_a=jnp.exp(x[0:3]), sigma_s=jnp.exp(x[3:6]), g=x[6], ior=x[7])
+
+
+def test_frozen_sampling_at_the_current_values_changes_nothing():
+    """Frozen at the material's own coefficients, the samples are the ones the render
+    draws anyway: the image is bit-identical."""
+    scene = _milk_scene()
+    key = jax.random.key(2)
+    np.testing.assert_array_equal(np.asarray(_value(_set_milk, scene, key, _milk_x(scene))),
+                                  np.asarray(_value(_set_milk, scene.with_frozen_sampling(), key, _milk_x(scene))))
+
+
+def test_frozen_sampling_elsewhere_is_unbiased():
+    """Sampling frozen at coefficients 2x off (sigma_a and sigma_s doubled, g 0.3, ior
+    1.2) draws other samples but stays unbiased: the mean image over 8 keys agrees with
+    the unfrozen one within 4 standard errors of the paired difference, per channel of
+    the image sum; and it is a different estimate (not the same samples)."""
+    scene = _milk_scene(spp=4, sss=8)
+    x = _milk_x(scene)
+    off = _set_milk(scene, jnp.concatenate([2 * x[:6], jnp.array([0.3, 1.2], F64)])).with_frozen_sampling()
+    off = eqx.tree_at(lambda s: s.translucent, off, scene.translucent)  # the coefficients back, sampling stays off
+    d = []
+    for k in range(8):
+        key = jax.random.key(40 + k)
+        a = np.asarray(_milk_sum(scene, key, x))
+        b = np.asarray(_milk_sum(off, key, x))
+        d.append(b - a)
+    d = np.array(d)
+    se = d.std(0, ddof=1) / np.sqrt(len(d))
+    assert np.all(se > 0)
+    assert np.all(np.abs(d.mean(0)) <= 4 * se), (d.mean(0), se)
+
+
+def test_unfrozen_fixed_key_render_is_not_smooth_in_sigma_a():
+    """Why fits freeze the sampling: without it the samples move with sigma_a and the
+    same-key difference quotient at a tiny step disagrees with AD (the derivative of the
+    expected image) by more than 1%. If this starts passing, sampling no longer depends
+    on the coefficients and the docs of `with_frozen_sampling` are out of date."""
     scene = _milk_scene()
     x0, key = _milk_x(scene), jax.random.key(0)
-    t = jnp.zeros(8, F64).at[0:3].set(x0[0:3])  # d/d log sigma_a, all channels
+    t = jnp.zeros(8, F64).at[0:3].set(x0[0:3])
     _, dy = _jvp(_set_milk, scene, key, x0, t)
-    fd = _central(lambda x: _value(_set_milk, scene, key, x), x0, t, EPS)
-    np.testing.assert_allclose(np.asarray(dy), np.asarray(fd), rtol=1e-4)
+    fd = _central(lambda x: _value(_set_milk, scene, key, x), x0, t, 1e-6)
+    rel = abs(float(jnp.sum(dy)) - float(jnp.sum(fd))) / abs(float(jnp.sum(fd)))
+    assert rel > 0.01, rel
 
 
 # --- finite gradients wherever the value is finite --------------------------------------
