@@ -2,7 +2,7 @@
 The console script itself is `fit._cli.main`, which adds `fit` on top.
 
 Exit status: 0 on success, 2 on bad input (with a one-line message), 1 on an internal
-error.
+error, 130 when interrupted (Ctrl-C), 141 when stdout was closed (``| head``).
 """
 
 from __future__ import annotations

@@ -202,6 +202,9 @@ def _remove_quietly(p: str) -> None:
 # --------------------------------------------------------------------------------------
 
 
+_ENCODE_ROWS = 256
+
+
 def write_image(path, rgb, *, exposure: float = 0.0) -> None:
     """Write linear Rec.709 radiance ``rgb`` of shape (H, W, 3) to ``path``.
 
@@ -223,19 +226,23 @@ def write_image(path, rgb, *, exposure: float = 0.0) -> None:
     if not np.isfinite(exposure):
         raise ImageError(f"{path}: exposure must be finite, got {exposure!r}")
     _check_finite(path, a, "image")
-    scaled = a.astype(np.float64) * (2.0 ** float(exposure))
+    scale = 2.0 ** float(exposure)
     h, w = a.shape[:2]
 
     if ext == ".exr":
+        # float32 throughout (a 4096x4096 image is 192 MB; no float64 copy)
         with np.errstate(over="ignore"):  # overflow is reported just below
-            pixels = scaled.astype(np.float32)
+            pixels = np.asarray(a, np.float32) * np.float32(scale)
         _check_finite(path, pixels, f"image times 2**exposure (exposure {exposure})")
         spec = oiio.ImageSpec(w, h, 3, "float")
         spec.channelnames = ("R", "G", "B")
         spec.attribute("compression", "zip")
     else:
-        encoded = srgb_encode(np.clip(scaled, 0.0, 1.0))
-        pixels = np.clip(np.round(encoded * 255.0), 0, 255).astype(np.uint8)
+        # encoded in blocks of rows, so the float64 sRGB transform never holds the whole image
+        pixels = np.empty((h, w, 3), np.uint8)
+        for y0 in range(0, h, _ENCODE_ROWS):
+            block = np.clip(np.asarray(a[y0:y0 + _ENCODE_ROWS], np.float64) * scale, 0.0, 1.0)
+            pixels[y0:y0 + _ENCODE_ROWS] = np.clip(np.round(srgb_encode(block) * 255.0), 0, 255).astype(np.uint8)
         spec = oiio.ImageSpec(w, h, 3, "uint8")
         spec.channelnames = ("R", "G", "B")
         spec.attribute("oiio:ColorSpace", "sRGB")
