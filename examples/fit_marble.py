@@ -9,7 +9,7 @@ prints the recovered and true coefficients and the time.
 
     python examples/fit_marble.py                  # 72x32 px, 16 spp, 32 BSSRDF samples
     python examples/fit_marble.py --quick          # 36x16 px, 2 spp, 4 samples, 3 steps
-    python examples/fit_marble.py --noisy          # target from another seed: MC noise
+    python examples/fit_marble.py --noisy          # target: another seed, 4x spp (independent noise)
     python examples/fit_marble.py --target ref.exr # fit an image of the whole scene instead
 """
 
@@ -27,7 +27,7 @@ MATERIAL = "marble_mid"
 
 def main(argv=None):
     p = parser(__doc__)
-    p.add_argument("--noisy", action="store_true", help="render the target with seed + 1 (independent noise)")
+    p.add_argument("--noisy", action="store_true", help="render the target with seed + 1 and 4x spp (independent noise)")
     p.add_argument("--target", help="fit this image of the scene (at the fit's resolution) instead of rendering one")
     p.add_argument("--solver", choices=("lm", "gn", "bfgs"), default="lm")
     p.add_argument("--max-steps", type=int, help="solver steps (default 60, 3 with --quick)")
@@ -51,17 +51,26 @@ def main(argv=None):
     scene = scene.with_camera(width=scene.camera.width // k, height=scene.camera.height // k)
     true = scene.material_params(MATERIAL)
     sa_true, ss_true = np.asarray(true["sigma_a"], np.float64), np.asarray(true["sigma_s"], np.float64)
+    init = {MATERIAL: {"sigma_a": 2 * sa_true, "sigma_s": 2 * ss_true}}
     if args.target:
         target = args.target
+    elif args.noisy:
+        # a measurement-like target: another seed and 4x the fit's samples per pixel
+        better = scene.with_settings(spp=4 * scene.settings.spp, seed=scene.settings.seed + 1)
+        target = np.asarray(render.render(better))
     else:
-        key = jax.random.key(scene.settings.seed + (1 if args.noisy else 0))
-        target = np.asarray(render.render(scene, key))
-    init = {MATERIAL: {"sigma_a": 2 * sa_true, "sigma_s": 2 * ss_true}}
+        # noise-free: the fit's own function at the truth (its key, and its sampling
+        # frozen where the fit freezes it, at the start)
+        import equinox as eqx
+
+        start = scene.with_material(MATERIAL, **init[MATERIAL]).with_frozen_sampling()
+        target = np.asarray(render.render(eqx.tree_at(lambda s: s.translucent, start, scene.translucent)))
     steps = args.max_steps or (3 if args.quick else 60)
     cam, st = scene.camera, scene.settings
     print(f"fit_marble: {cam.width}x{cam.height} px, spp {st.spp}, sss_samples {st.sss_samples}, solver {args.solver}, "
           f"start: every coefficient x2", flush=True)
-    res = fit.fit_materials(scene, target, MATERIAL, init=init, solver=args.solver, max_steps=steps)
+    res = fit.fit_materials(scene, target, MATERIAL, init=init, solver=args.solver, max_steps=steps,
+                            resample=2 if (args.noisy or args.target) else 0)
     m = res.materials[MATERIAL]
     print(res.summary())
     print(f"{'':10}{'channel':>8}{'true':>12}{'fitted':>12}{'+-':>10}{'error':>9}")

@@ -33,6 +33,9 @@ def register(sub, add_overrides) -> None:
     p.add_argument("--schedule", metavar="K[:SPP[:SSS[:STEPS]]],...",
                    help="coarse-to-fine stages, e.g. 4:32,1 (1/4 resolution at 32 spp, then full resolution)")
     p.add_argument("--max-steps", type=int, default=100, help="solver steps per stage (default 100)")
+    p.add_argument("--resample", type=int, default=2, metavar="N",
+                   help="solve the last stage up to N more times with the BSSRDF sampling re-frozen at the solution "
+                        "(default 2; 0: sampling stays frozen at the start)")
     p.add_argument("--rtol", type=float, default=1e-5, help="relative tolerance (default 1e-5)")
     p.add_argument("--atol", type=float, default=1e-6, help="absolute tolerance (default 1e-6)")
     p.add_argument("-o", "--output", required=True, help="fitted materials as TOML ([materials.NAME] tables)")
@@ -58,6 +61,8 @@ def cmd_fit(args) -> int:
         raise UsageError(f"-o {args.output}: directory {out_dir} does not exist")
     if args.max_steps < 1:
         raise UsageError(f"--max-steps must be >= 1, got {args.max_steps}")
+    if args.resample < 0:
+        raise UsageError(f"--resample must be >= 0, got {args.resample}")
     loss = args.loss or "l2"
     if loss != "l2" and args.solver != "bfgs":
         raise UsageError(f"--loss {loss} needs --solver bfgs")
@@ -76,7 +81,7 @@ def cmd_fit(args) -> int:
     res = fit_materials(scene, args.target, args.material, mask=args.mask, fit_exposure=args.exposure,
                         solver=args.solver, loss=loss, loss_scale=args.loss_scale, init=args.init,
                         schedule=schedule, max_steps=args.max_steps, rtol=args.rtol, atol=args.atol,
-                        progress=progress)
+                        progress=progress, resample=args.resample)
     elapsed = time.perf_counter() - t0
     print(res.summary())
     write_fitted_toml(args.output, res, source=args.scene)
@@ -84,6 +89,7 @@ def cmd_fit(args) -> int:
     if args.report:
         inputs = dict(scene=args.scene, targets=args.target, materials=args.material, mask=args.mask,
                       solver=args.solver, loss=loss, exposure=args.exposure, init=args.init, schedule=args.schedule,
+                      resample=args.resample,
                       spp=scene.settings.spp, sss_samples=scene.settings.sss_samples, seed=scene.settings.seed)
         for p in write_report(args.report, res, inputs=inputs):
             print(f"wrote {p}")

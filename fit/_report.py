@@ -67,7 +67,8 @@ def loss_curve(path, result: FitResult) -> None:
         sel = st == s
         info = result.stages[int(s)]
         ax.semilogy(x[sel], np.maximum(h[sel], 1e-300), "o-", ms=3,
-                    label=f"stage {int(s)}: {info.width}x{info.height}, {info.spp} spp, {info.sss_samples} sss")
+                    label=f"stage {int(s)}: {info.width}x{info.height}, {info.spp} spp, {info.sss_samples} sss"
+                          + (f" (sampling re-frozen, round {info.round})" if info.round else ""))
     ax.set_xlabel("solver step")
     ax.set_ylabel("loss (0.5 sum of squared relative residuals)" if result.loss == "l2" else f"{result.loss} loss")
     ax.set_title(f"{result.solver}: {'converged' if result.success else 'not converged'} in {result.num_steps} steps")

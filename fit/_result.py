@@ -46,7 +46,8 @@ class MaterialFit:
 
 @dataclasses.dataclass(frozen=True)
 class StageInfo:
-    """One stage of the schedule as run: resolution, sample counts, steps, verdict, time."""
+    """One solve of the schedule as run: resolution, sample counts, steps, verdict, time,
+    and which round of re-freezing the sampling it was (see `fit_materials`' `resample`)."""
 
     downsample: int
     width: int
@@ -58,6 +59,7 @@ class StageInfo:
     success: bool
     loss: float
     time_s: float
+    round: int = 0  # 0: the stage's first solve; k: its k-th re-solve with sampling re-frozen
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +70,7 @@ class FitResult:
     - `exposure`, `exposure_err`: fitted exposure scale per target (None unless fitted).
     - `loss_history`: the loss (0.5 * sum of squared relative residuals; the robust loss
       for BFGS) at the start and after every solver step, all stages in order;
-      `history_stage`: the stage of each entry.
+      `history_stage`: the entry of `stages` (the solve) each loss belongs to.
     - `trial_losses`: the loss at every point a step evaluated (including rejected
       trial points of Levenberg-Marquardt's trust region).
     - `success`, `result` (the optimistix RESULTS message of the last stage, "" on
@@ -128,7 +130,9 @@ class FitResult:
             cells = "  ".join(f"{v:.5g} +- {e:.2g}" for v, e in zip(self.exposure, self.exposure_err))
             lines.append(f"exposure per target: {cells}")
         verdict = "converged" if self.success else f"NOT converged: {self.result}"
-        lines.append(f"solver {self.solver} ({self.loss} loss): {verdict} after {self.num_steps} steps; "
+        rounds = sum(1 for st in self.stages if st.round)
+        solves = f" in {len(self.stages)} solves (sampling re-frozen {rounds}x)" if rounds else ""
+        lines.append(f"solver {self.solver} ({self.loss} loss): {verdict} after {self.num_steps} steps{solves}; "
                      f"loss {self.loss_history[0]:.4g} -> {self.loss_history[-1]:.4g}; "
                      f"relative RMSE {', '.join(f'{r:.4f}' for r in self.rel_rmse)}")
         lines.append(f"time {self.time_s:.1f} s (compilation included), {self.step_time_s:.3f} s per step")

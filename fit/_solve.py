@@ -201,6 +201,13 @@ def _stage_inputs(scenes, targets, masks, stage: Stage, names):
     return out_s, out_t, out_m
 
 
+def _freeze_sampling(scenes, params, names):
+    """Each distinct scene with its BSSRDF sampling frozen at `params` (the fit's unknowns
+    put into the scene); the same scene object for several targets stays one object."""
+    done: dict[int, Scene] = {}
+    return [done.setdefault(id(s), apply_params(s, params, names).with_frozen_sampling()) for s in scenes]
+
+
 def _make_args(scenes, keys, targets, masks, materials, fit_exposure) -> FitArgs:
     uniq, ukeys, scene_of = [], [], []
     for s, k in zip(scenes, keys):
@@ -241,6 +248,9 @@ def fit_materials(
     rtol: float = 1e-5,
     atol: float = 1e-6,
     progress: Callable[[int, float, float], None] | None = None,
+    resample: int = 2,
+    resample_tol: float = 1e-3,
+    freeze_sampling: bool = True,
 ) -> FitResult:
     """Fit sigma_a and sigma_s (RGB, 1/mm) of translucent `materials` so that renders of
     `scene` match `targets`.
@@ -268,6 +278,12 @@ def fit_materials(
       on the relative residuals, optimistix's Cauchy termination).
     - `progress`: called on the host after every step with (step, trial loss, accepted
       loss).
+    - `resample`, `resample_tol`: every solve renders with its BSSRDF sampling frozen at
+      the parameters it starts from (`render.Scene.with_frozen_sampling`), which makes
+      the fixed-key residuals smooth in the unknowns. The samples then follow the start,
+      not the solution; so the last stage is solved again with the sampling re-frozen at
+      the solution, up to `resample` more times, until no log-parameter moves by more
+      than `resample_tol`. Each round is one more `StageInfo` (its `round` counts).
 
     **Returns:** a `FitResult`. Standard errors come from the Gauss-Newton Hessian of the
     last stage, (J^T J)^-1 times the residual variance, propagated from the
@@ -299,6 +315,8 @@ def fit_materials(
     for s in scenes:
         if not isinstance(s, Scene):
             raise FitError(f"expected a render.Scene, got {type(s).__name__}")
+    if not (isinstance(resample, int) and resample >= 0):
+        raise FitError(f"resample must be a non-negative integer, got {resample!r}")
     names = check_materials(scenes[0], materials)
     for s in scenes[1:]:
         check_materials(s, names)
@@ -318,12 +336,20 @@ def fit_materials(
     sol_obj = make_solver(solver, rtol, atol)
     losses, stage_of, trials, infos = [], [], [], []
     last = None
-    for si, stage in enumerate(stages):
+    runs = [(si, 0) for si in range(len(stages))]
+    i_run = 0
+    while i_run < len(runs):
+        si, rnd = runs[i_run]
+        stage = stages[si]
+        i_run += 1
         s_scenes, s_tgts, s_masks = _stage_inputs(scenes, tgts, masks, stage, tnames)
+        if freeze_sampling:
+            s_scenes = _freeze_sampling(s_scenes, y, names)
         args = _make_args(s_scenes, keys, s_tgts, s_masks, names, fit_exposure)
         rec = _Recorder(progress)
         _RECORDERS.append(rec)
         t0 = time.perf_counter()
+        y_before = y
         try:
             value, result, nsteps, res, jac, imgs = _solve(sol_obj, y, args, stage.max_steps or max_steps, loss, float(loss_scale))
             jax.block_until_ready((value, res, jac, imgs))
@@ -338,7 +364,7 @@ def fit_materials(
         rows = rec.rows
         hist = ([rows[0][0]] if rows else []) + [r[1] for r in rows[1:]] + [final_loss]
         losses += hist
-        stage_of += [si] * len(hist)
+        stage_of += [len(infos)] * len(hist)
         trials += [r[0] for r in rows]
         times = np.diff([r[2] for r in rows])
         step_time = float(np.median(times)) if len(times) else float("nan")
@@ -346,8 +372,13 @@ def fit_materials(
         msg = "" if ok else optx.RESULTS[result]
         sc0 = s_scenes[0]
         infos.append(StageInfo(stage.downsample, sc0.camera.width, sc0.camera.height, sc0.settings.spp,
-                               sc0.settings.sss_samples, int(nsteps), msg, ok, final_loss, elapsed))
+                               sc0.settings.sss_samples, int(nsteps), msg, ok, final_loss, elapsed, rnd))
         last = (args, res, np.asarray(jac, np.float64), imgs, s_tgts, s_masks, step_time, ok, msg)
+        # the last stage again, with the sampling frozen at the new solution, until the
+        # solution stops moving (`resample_tol`, in log units) or `resample` rounds are spent
+        change = float(np.max(np.abs(np.asarray(ravel_pytree(y)[0]) - np.asarray(ravel_pytree(y_before)[0]))))
+        if freeze_sampling and si == len(stages) - 1 and rnd < resample and change > resample_tol:
+            runs.append((si, rnd + 1))
 
     args, res, jac, imgs, s_tgts, s_masks, step_time, ok, msg = last
     flat, _ = ravel_pytree(y)

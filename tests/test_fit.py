@@ -13,6 +13,7 @@ import json
 import os
 import tomllib
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -110,24 +111,47 @@ def skim_target12(milk12):
 
 
 @pytest.mark.slow
-def test_recovers_skim_milk_from_whole_milk(milk16, skim_target):
-    """Inverse crime (target rendered with the fit's own key): starting from whole milk
-    (sigma_s 3.6x, sigma_a 0.8-1x the truth), Levenberg-Marquardt recovers all six skim
-    milk coefficients within 1%. With the current render this is not exact: under a
-    fixed key its BSSRDF samples move with sigma (see tests/test_gradients.py), so the
-    residual is only zero at the truth and rough around it; measured 0.44%, 38 steps,
-    about 60 s."""
+def test_recovers_skim_milk_from_whole_milk(milk16):
+    """Noise-free inverse crime: the target is the fit's own deterministic function at
+    the truth (same key, BSSRDF sampling frozen where the fit freezes it: at its start,
+    whole milk). From whole milk (sigma_s 3.6x, sigma_a 0.8-1x the truth),
+    Levenberg-Marquardt recovers all six skim milk coefficients within 1% (measured:
+    to 1e-4 or better; the render is smooth, so LM converges as on a closed form), the
+    loss falls by orders of magnitude and never rises."""
     scene = render.load_scene(milk16, dtype=F32)
-    res = fit.fit_materials(scene, skim_target, "milk")
+    truth = scene.with_frozen_sampling().with_material("milk", sigma_a=SKIM.sigma_a, sigma_s=SKIM.sigma_s)
+    target = np.asarray(render.render(truth))
+    res = fit.fit_materials(scene, target, "milk", resample=0)
     m = res.materials["milk"]
     print(res.summary())
     np.testing.assert_allclose(m.sigma_a, SKIM.sigma_a, rtol=0.01)
     np.testing.assert_allclose(m.sigma_s, SKIM.sigma_s, rtol=0.01)
     h = res.loss_history
-    assert h[0] > 1.0 and h[-1] < 1e-2 * h[0]
+    assert h[0] > 1.0 and h[-1] < 1e-6 * h[0]
     assert np.all(np.diff(h) <= 1e-6 * h[0])  # LM keeps the best point: the loss never rises
-    assert len(h) == res.num_steps + 1
-    assert res.images[0].shape == (16, 16, 3) and res.rel_rmse[0] < 0.05
+    assert len(h) == res.num_steps + 1 and len(res.stages) == 1
+    assert res.images[0].shape == (16, 16, 3) and res.rel_rmse[0] < 1e-3
+
+
+@pytest.mark.slow
+def test_same_key_target_with_resampling_rounds(milk16):
+    """The everyday inverse crime: the target rendered the ordinary way (sampling from
+    the true coefficients, the fit's key). The fit's samples follow its start, so it
+    re-freezes them at each solution (`resample`) and approaches the target's samples:
+    after the rounds every coefficient is within 3% of the truth (measured 0.2-1.2% after
+    4-8 rounds; the floor is set by samples that change branch when the frozen
+    coefficients move), each round one StageInfo, and the last round's loss below the
+    first's."""
+    scene = render.load_scene(milk16, dtype=F32)
+    truth = scene.with_material("milk", sigma_a=SKIM.sigma_a, sigma_s=SKIM.sigma_s)
+    target = np.asarray(render.render(truth))
+    res = fit.fit_materials(scene, target, "milk", resample=8, resample_tol=2e-3)
+    m = res.materials["milk"]
+    print(res.summary())
+    np.testing.assert_allclose(m.sigma_a, SKIM.sigma_a, rtol=0.03)
+    np.testing.assert_allclose(m.sigma_s, SKIM.sigma_s, rtol=0.03)
+    assert [st.round for st in res.stages] == list(range(len(res.stages))) and len(res.stages) > 1
+    assert res.stages[-1].loss < res.stages[0].loss
 
 
 @pytest.mark.slow
@@ -135,8 +159,9 @@ def test_noisy_target_within_four_standard_errors(milk16):
     """A target from another seed (independent noise, 16 spp): every fitted coefficient
     lies within 4 standard errors of the truth, the errors being the Gauss-Newton ones
     scaled by the residual variance (which is the two renders' noise). Measured: z within
-    [-0.4, 1.6]; the standard errors are 14-29% on sigma_a (skim milk's sigma_a and
-    sigma_s are nearly degenerate in this small image)."""
+    [-3.0, 1.2], blue the furthest (sigma_a and sigma_s of blue moved together); the
+    standard errors are 14-29% on sigma_a (skim milk's sigma_a and sigma_s are nearly
+    degenerate in this small image)."""
     scene = render.load_scene(milk16, dtype=F32)
     truth = scene.with_material("milk", sigma_a=SKIM.sigma_a, sigma_s=SKIM.sigma_s)
     target = np.asarray(render.render(truth, jax.random.key(7)))
@@ -150,22 +175,19 @@ def test_noisy_target_within_four_standard_errors(milk16):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "the fixed-key render is not smooth in the marble coefficients (its BSSRDF samples move "
-    "with sigma, tests/test_gradients.py): LM stops 4-13% from the truth (sigma_a x[1.10, "
-    "1.06, 1.04], sigma_s x[1.11, 1.12, 1.13]; GN after 60 steps: 0-8%). Passes once the render "
-    "can freeze its sampling coefficients during a fit."))
 def test_recovers_marble_from_every_coefficient_off_by_2x():
-    """Inverse crime on the middle sphere of marble_scales (10 mm per unit; 36x16 px, 16
-    spp, 32 sss): from sigma_a and sigma_s both x2 (same reduced albedo, half the
-    diffusion length), recover all six within 1%."""
+    """Noise-free inverse crime on the middle sphere of marble_scales (10 mm per unit;
+    36x16 px, 16 spp, 32 sss; sampling frozen at the fit's start in both the target and
+    the fit): from sigma_a and sigma_s both x2 (same reduced albedo, half the diffusion
+    length: the direction the image constrains least), recover all six within 1%."""
     scene = render.load_scene(os.path.join(SCENES, "marble_scales.toml"), dtype=F32, spp=16, sss_samples=32,
                               light_samples=1).with_camera(width=36, height=16)
     p = scene.material_params("marble_mid")
     sa, ss = np.asarray(p["sigma_a"], np.float64), np.asarray(p["sigma_s"], np.float64)
-    target = np.asarray(render.render(scene))
-    res = fit.fit_materials(scene, target, "marble_mid", init={"marble_mid": {"sigma_a": 2 * sa, "sigma_s": 2 * ss}},
-                            max_steps=60)
+    start = scene.with_material("marble_mid", sigma_a=2 * sa, sigma_s=2 * ss)
+    target = np.asarray(render.render(eqx.tree_at(lambda s: s.translucent, start.with_frozen_sampling(),
+                                                  scene.translucent)))
+    res = fit.fit_materials(start, target, "marble_mid", resample=0, max_steps=60)
     m = res.materials["marble_mid"]
     print(res.summary())
     np.testing.assert_allclose(m.sigma_a, sa, rtol=0.01)
@@ -177,19 +199,20 @@ def test_recovers_marble_from_every_coefficient_off_by_2x():
 # (24x24), 16 spp, 32 sss samples, seed 0, from the measured coefficients. Recorded
 # (regression guard; docs/fitting.md): fitted / measured
 MITSUBA_RECORDED = dict(
-    sigma_a=[0.470, 0.443, 0.527],
-    sigma_s_prime=[0.983, 0.862, 0.703],
-    rel_rmse=0.1478,  # at the measured coefficients: 0.1520
+    sigma_a=[0.0, 0.046, 0.310],
+    sigma_s_prime=[0.828, 0.675, 0.506],
+    rel_rmse=0.1488,  # at the measured coefficients: 0.1520
 )
 
 
 @pytest.mark.slow
 def test_fit_to_the_mitsuba_volumetric_reference():
     """How the dipole's bias looks to the inverse problem: fitting the dipole to the
-    volumetric reference moves sigma_a to about half the measured value and sigma_s' down
-    by 2-30%, and leaves a relative RMSE of 0.148 (0.152 at the measured coefficients;
-    both include our own noise at this setting). Tolerances: the recorded ratios +- 0.05
-    (sigma_s') and +- 0.15 (sigma_a, whose standard error is 22-75%), the RMSE + 0.005."""
+    volumetric reference moves sigma_a to 0-30% of the measured value (its standard
+    errors are 0.2-0.4 of the measured value: barely determined) and sigma_s' down by
+    17-49%, and leaves a relative RMSE of 0.149 (0.152 at the measured coefficients; both
+    include our own noise at this setting). Tolerances: the recorded ratios +- 0.05
+    (sigma_s') and +- 0.15 (sigma_a), the RMSE + 0.005."""
     ref = read_image(os.path.join(HERE, "data", "milk_sphere_volpath_x8.exr"))
     scene = render.load_scene(os.path.join(SCENES, "milk_sphere.toml"), dtype=F32, spp=16, sss_samples=32)
     scene = scene.with_camera(width=scene.camera.width // 8, height=scene.camera.height // 8)
@@ -301,6 +324,8 @@ def test_bad_masks_and_options(small_scene, tmp_path):
         fit.fit_materials(small_scene, target, "milk", init="skim")
     with pytest.raises(fit.FitError, match="2 scenes for 1 targets"):
         fit.fit_materials([small_scene, small_scene], target, "milk")
+    with pytest.raises(fit.FitError, match="resample must be a non-negative integer"):
+        fit.fit_materials(small_scene, target, "milk", resample=-1)
 
 
 def test_cli_bad_input_exits_2(milk16, tmp_path, capsys):
@@ -312,6 +337,8 @@ def test_cli_bad_input_exits_2(milk16, tmp_path, capsys):
     assert "glassmilk fit: error:" in err and "8x8" in err and "16x16" in err
     rc = cli_main(["fit", milk16, "--target", p, "--material", "milk", "-o", str(tmp_path / "f.txt")])
     assert rc == 2 and ".toml" in capsys.readouterr().err
+    rc = cli_main(["fit", milk16, "--target", p, "--material", "milk", "-o", str(tmp_path / "f.toml"), "--resample", "-1"])
+    assert rc == 2 and "--resample must be >= 0" in capsys.readouterr().err
 
 
 # --- the fitted TOML -------------------------------------------------------------------
@@ -367,8 +394,11 @@ def test_fit_api_smoke(milk12, skim_target12):
     seen = []
     res = fit.fit_materials(scene, skim_target12, "milk", max_steps=FAST_STEPS, progress=lambda *a: seen.append(a))
     h = res.loss_history
-    assert len(h) == res.num_steps + 1 and res.num_steps <= FAST_STEPS and len(seen) == res.num_steps
-    assert h[-1] < 0.5 * h[0] and np.all(np.diff(h) <= 1e-6 * h[0])
+    assert len(h) == res.num_steps + len(res.stages) and len(seen) == res.num_steps  # each solve records its start
+    assert h[-1] < 0.5 * h[0]
+    for k in range(len(res.stages)):  # within a solve LM keeps the best point: the loss never rises
+        hk = h[res.history_stage == k]
+        assert np.all(np.diff(hk) <= 1e-6 * hk[0]) and res.stages[k].num_steps <= FAST_STEPS
     m = res.materials["milk"]
     assert np.all(np.isfinite(m.sigma_a_err)) and np.all(m.sigma_a_err > 0) and np.all(m.sigma_s_err > 0)
     assert res.covariance.shape == (6, 6) and np.allclose(res.covariance, res.covariance.T)
@@ -415,9 +445,11 @@ def test_bfgs_robust_loss_with_a_coarse_stage(milk12, skim_target12):
     scene = render.load_scene(milk12, dtype=F32)
     res = fit.fit_materials(scene, skim_target12, "milk", solver="bfgs", loss="huber", schedule=["2:8", "1"],
                             max_steps=4)
-    assert [(st.width, st.height, st.spp) for st in res.stages] == [(6, 6, 8), (12, 12, 4)]
+    assert [(st.width, st.height, st.spp, st.round) for st in res.stages][:2] == [(6, 6, 8, 0), (12, 12, 4, 0)]
+    # then the last stage again with the sampling re-frozen, rounds counted
+    assert all((st.width, st.spp, st.round) == (12, 4, i + 1) for i, st in enumerate(res.stages[2:]))
     st = res.history_stage
-    assert set(st.tolist()) == {0, 1} and np.all(np.diff(st) >= 0)
+    assert set(st.tolist()) == set(range(len(res.stages))) and np.all(np.diff(st) >= 0)
     h0 = res.loss_history[st == 0]
     assert h0[-1] < h0[0]
     assert res.num_steps == sum(s.num_steps for s in res.stages)
@@ -442,7 +474,7 @@ def test_cli_fit_writes_a_loadable_toml_and_the_report(milk12, skim_target12, tm
         summary = json.load(f)
     fitted = _read_toml(out)["materials"]["milk"]
     np.testing.assert_allclose(fitted["sigma_a"], summary["materials"]["milk"]["sigma_a"], rtol=1e-6)
-    assert len(summary["loss_history"]) == summary["num_steps"] + 1
+    assert len(summary["loss_history"]) == summary["num_steps"] + len(summary["stages"])
     data = _read_toml(milk12)
     data["materials"]["milk"] = fitted
     scene = render.scene_from_dict(data, dtype=F32)

@@ -1,4 +1,4 @@
-"""examples/fit_marble.py and examples/gradient_image.py run with --quick and write their
+"""examples/fit_marble.py, fit_milk.py and gradient_image.py run with --quick and write their
 files (finite images; the fitted TOML loads back)."""
 
 from __future__ import annotations
@@ -51,3 +51,16 @@ def test_gradient_image_quick(tmp_path, capsys):
     assert np.all(d[..., 1:] == 0)  # green and blue do not depend on red sigma_a
     assert np.abs(d[..., 0]).max() > 0
     assert os.path.getsize(out["png"]) > 0 and os.path.getsize(out["render_png"]) > 0
+
+
+def test_fit_milk_quick(tmp_path, capsys):
+    out = _load("fit_milk").main(["--quick", "--out", str(tmp_path)])
+    text = capsys.readouterr().out
+    assert "fit_milk: done in" in text and "sigma_a" in text
+    for key in ("png", "loss", "exr", "toml"):
+        assert os.path.getsize(out[key]) > 0
+    img = read_image(out["exr"])
+    assert img.shape == (8, 8, 3) and np.all(np.isfinite(img)) and img.mean() > 1e-3
+    assert _read_toml(out["toml"])["materials"]["milk"]["type"] == "translucent"
+    res = out["result"]
+    assert res.num_steps <= 3 and res.loss_history[-1] < res.loss_history[0]
