@@ -116,11 +116,14 @@ def _compile_checked(scene, **kwargs):
         need = 0
     have = available_memory_bytes()
     if need > 0.8 * have:
-        chunk = scene.settings.chunk_size
+        from ._integrator import chunk_size
+
+        chunk = chunk_size(scene)  # the scene's, or the automatic one
+        now = f"now {chunk}" if scene.settings.chunk_size is not None else f"now auto: {chunk}"
         suggest = max(1, int(chunk * 0.4 * have / need))
         raise UsageError(
             f"this render needs an estimated {need / 2**30:.1f} GiB but {have / 2**30:.1f} GiB is available; "
-            f"use a smaller chunk, e.g. --chunk-size {suggest} (now {chunk})")
+            f"use a smaller chunk, e.g. --chunk-size {suggest} ({now})")
     return lambda sc: compiled(sc, key)
 
 

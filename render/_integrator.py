@@ -395,12 +395,71 @@ def _render_pixels(scene: Scene, seed, pixels, aovs: bool):
     return jax.tree_util.tree_map(lambda x: jnp.mean(x.reshape(P, spp, *x.shape[1:]), axis=1), out)
 
 
+# The automatic chunk size (RenderSettings.chunk_size None, "auto" in a scene file) bounds
+# the ray queries of one chunk rather than its camera rays. Measured on the CPU (2 cores;
+# docs/benchmarks.md "Chunk size", benchmarks/chunk_size.py), small chunks win for every
+# scene, and the more work a ray carries the smaller the best chunk: glass_sphere (12
+# queries per camera ray) is fastest at 128 rays and 3-4x slower at 4096-65536; the milk
+# scenes (~820 queries per ray) are fastest at 16-64 rays, 1.4-1.7x faster there than at
+# 256 and 2.3-3.9x faster than at 16384 (one chunk of those images). A chunk's bounce steps
+# and shading terms are skipped once no path of the chunk needs them (`trace_random`,
+# `shade`), which a small chunk of neighbouring pixels reaches early, and its buffers
+# (XLA's temporaries: 0.2-2 kB per camera ray for glass, 50-150 kB for milk) stay in the
+# caches. Other backends are not measured here: there the rule keeps the earlier default
+# of 65536 rays, bounded so that a translucent chunk does not need gigabytes (milk_sphere:
+# 1.6 GB at 65536 rays).
+AUTO_CHUNK_QUERIES = {"cpu": 2**11}  # ray queries per chunk the automatic chunk aims at
+AUTO_CHUNK_QUERIES_OTHER = 2**23  # on other backends (GPU, TPU): not measured
+AUTO_CHUNK_MIN = 16  # camera rays
+AUTO_CHUNK_MAX = 65536  # camera rays: the fixed default before the automatic one
+
+
+def ray_queries_per_ray(scene: Scene) -> int:
+    """Ray-scene intersection queries the fixed-shape program runs per camera ray (one
+    path of a camera sample; with branching="tree", per leaf of its ray tree): a
+    `nearest_hit` per path step, and per terminal event one shadow ray per light sample
+    at a diffuse hit, and at a translucent hit sss_samples probe rays, each with a shadow
+    ray per light sample, plus, with single scattering, one exit ray and an exit and a
+    shadow ray per sss sample and light sample (render._bench.ray_queries_per_sample
+    counts the same per camera sample)."""
+    s = scene.settings
+    lights = scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0]
+    K = lights + n_random_lights(scene)
+    per_event = K if scene.structure.has("diffuse") else 0
+    if scene.structure.has("translucent"):
+        N = s.sss_samples
+        per_event += N * (1 + K)
+        if any(m.single_scattering for m in scene.structure.materials if m.mtype == "translucent"):
+            per_event += 1 + 2 * N * K
+    steps = 1 if s.branching == "tree" else n_steps(scene)  # a tree: ~one node per leaf
+    return steps + per_event
+
+
+def auto_chunk_size(scene: Scene, backend: str | None = None) -> int:
+    """The chunk size (camera rays per chunk) used where the scene's chunk_size is "auto":
+    the budget of ray queries per chunk (AUTO_CHUNK_QUERIES for `backend`, default
+    `jax.default_backend()`) divided by `ray_queries_per_ray`, rounded down to a power of
+    two and clamped to [AUTO_CHUNK_MIN, AUTO_CHUNK_MAX]. On the CPU: glass_sphere 128,
+    glass_of_water 64, every milk scene 16; elsewhere: glass_sphere 65536, milk 8192."""
+    backend = jax.default_backend() if backend is None else backend
+    budget = AUTO_CHUNK_QUERIES.get(backend, AUTO_CHUNK_QUERIES_OTHER)
+    rays = max(1, budget // max(1, ray_queries_per_ray(scene)))
+    return int(min(AUTO_CHUNK_MAX, max(AUTO_CHUNK_MIN, 2 ** (rays.bit_length() - 1))))
+
+
+def chunk_size(scene: Scene) -> int:
+    """The scene's chunk size in camera rays: its chunk_size setting, or the automatic
+    one (`auto_chunk_size`) where that is None."""
+    c = scene.settings.chunk_size
+    return auto_chunk_size(scene) if c is None else int(c)
+
+
 def chunk_layout(scene: Scene, n_devices: int = 1) -> tuple[int, int]:
-    """(pixels per chunk, number of chunks per device) for the scene's chunk_size
-    (camera rays per chunk)."""
+    """(pixels per chunk, number of chunks per device) for the scene's chunk size
+    (camera rays per chunk, `chunk_size`)."""
     P = math.ceil(scene.camera.width * scene.camera.height / n_devices)
     rays = scene.settings.spp * (2 ** n_steps(scene) if scene.settings.branching == "tree" else 1)
-    ppc = max(1, min(P, scene.settings.chunk_size // rays))
+    ppc = max(1, min(P, chunk_size(scene) // rays))
     return ppc, math.ceil(P / ppc)
 
 

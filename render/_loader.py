@@ -230,8 +230,18 @@ COMMON_SHAPE_KEYS = ("type", "material", "priority")
 
 def validate_settings(settings: RenderSettings, source: str = "") -> RenderSettings:
     where = "render"
-    for key in ("spp", "light_samples", "sss_samples", "chunk_size"):
+    for key in ("spp", "light_samples", "sss_samples"):
         _integer(getattr(settings, key), source, where, key, minimum=1)
+    # chunk_size: camera rays per chunk, or "auto" (stored as None: the integrator picks
+    # it from the scene, render.auto_chunk_size)
+    chunk = settings.chunk_size
+    if isinstance(chunk, str) and chunk == "auto":
+        settings = settings.replace(chunk_size=None)
+    elif chunk is not None:
+        if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
+            _fail(source, where, f'chunk_size must be a positive integer (camera rays per chunk) or "auto", '
+                  f"got {_kind_of(chunk)} ({_show(chunk)})")
+        _integer(chunk, source, where, "chunk_size", minimum=1)
     _integer(settings.max_depth, source, where, "max_depth", minimum=0)
     _integer(settings.seed, source, where, "seed", minimum=0)
     for key, valid in (("sampler", SAMPLERS), ("branching", BRANCHING)):
@@ -474,7 +484,8 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None,
     """Build a validated `Scene` from a dictionary with the layout of a scene file.
 
     `overrides` replace keys of the [render] table (spp, max_depth, light_samples,
-    sss_samples, seed, sampler, branching, chunk_size); None is ignored.
+    sss_samples, seed, sampler, branching, chunk_size); None is ignored (chunk_size="auto"
+    asks for the automatic chunk size).
     `dtype` is the floating type of every leaf (default: float64 when jax x64 is enabled,
     else float32). Raises `SceneError` for anything that does not follow docs/scenes.md.
     """

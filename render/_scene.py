@@ -141,7 +141,10 @@ class RenderSettings:
     seed: int = 0
     sampler: Literal["independent", "stratified", "cmj"] = "cmj"
     branching: Literal["random", "tree"] = "random"
-    chunk_size: int = 65536  # camera rays per chunk
+    # camera rays per chunk; None ("auto" in a scene file): picked from the scene's ray
+    # queries per camera ray by render._integrator.auto_chunk_size (on the CPU: 128 for
+    # glass_sphere, 16 for the milk scenes)
+    chunk_size: int | None = None
 
     def replace(self, **changes) -> "RenderSettings":
         return dataclasses.replace(self, **changes)
