@@ -126,17 +126,19 @@ def interact(scene: Scene, table: _media.MediaTable, st: Path) -> Interaction:
     miss = hit.slot < 0
     is_light = hit.slot >= S
     L = st.L
+    _, ext = _media.current(table, st.inside)
     if scene.has_environment:
-        L = L + jnp.where(st.alive & miss, st.thr * scene.environment.radiance, 0.0)
+        # escaping from inside an absorbing medium (a half-space) loses everything
+        L = L + jnp.where(st.alive & miss, st.thr * jnp.where(ext > 0, 0.0, 1.0) * scene.environment.radiance, 0.0)
     if scene.sphere_lights.radius.shape[0]:
         li = jnp.clip(hit.slot - S, 0, scene.sphere_lights.radius.shape[0] - 1)
-        L = L + jnp.where(st.alive & is_light, st.thr * scene.sphere_lights.radiance[li], 0.0)
+        t_l = jnp.where(is_light, hit.t, 0.0)  # a light inside a medium: Beer-Lambert up to it
+        L = L + jnp.where(st.alive & is_light, st.thr * jnp.exp(-ext * t_l) * scene.sphere_lights.radiance[li], 0.0)
     surf = st.alive & ~miss & ~is_light
     s = jnp.clip(hit.slot, 0, max(S - 1, 0))
     t = jnp.where(surf, hit.t, 0.0)
     p = st.o + t * st.d
     n = slot_normal(scene, p, hit.slot, hit.part)
-    _, ext = _media.current(table, st.inside)
     thr = st.thr * jnp.exp(-ext * t)
     mtype = lookup(lay.mtype, s, -1)
     med = lookup(lay.medium, s, -1)

@@ -79,6 +79,23 @@ def test_light_inside_glass_and_max_depth_inside_medium():
         assert np.all(np.isfinite(img)) and np.all(img >= 0)
 
 
+@pytest.mark.parametrize("light_inside", [True, False])
+def test_sphere_light_seen_through_an_absorbing_medium(light_inside):
+    """The camera inside an absorbing dielectric of ior 1 (no refraction, no Fresnel)
+    looks at a sphere light 4 units away, inside the same solid or outside it: the pixel
+    is the light's radiance times exp(-absorption x path length in the medium), Beer-Lambert
+    on the last segment too (4 units inside; 10 - 0 = up to the solid's surface when the
+    light is outside it)."""
+    a = np.array([0.1, 0.2, 0.3])
+    big = 10.0 if light_inside else 3.0
+    lights = [{"type": "sphere", "center": [0, 0, -5.0], "radius": 1.0, "radiance": 2.0}]
+    s = _scene([sphere(r=big)], {"glass": {"type": "dielectric", "ior": 1.0, "absorption": a.tolist()}},
+               eye=(0, 0, 0), look=(0, 0, -1), lights=lights, size=1, dtype=jnp.float64, spp=1)
+    s = s.with_camera(fov=1e-4)
+    img = np.asarray(render.render(s))[0, 0]
+    np.testing.assert_allclose(img, 2.0 * np.exp(-a * (4.0 if light_inside else big)), rtol=1e-6)
+
+
 def _slab(sigma_a, sigma_s, *, dtype=jnp.float64, radius=None):
     mat = {"type": "translucent", "sigma_a": sigma_a, "sigma_s": sigma_s, "ior": 1.3}
     shape = ({"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "m"} if radius is None
