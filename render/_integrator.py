@@ -485,11 +485,14 @@ def _render(scene: Scene, key, progress: bool, aovs: bool, n_devices: int):
     def block(scene, seed, pixels):
         """Render the (nchunks, ppc) pixel indices of one device, chunk by chunk."""
 
+        every = max(1, nchunks // 100)  # a host callback costs ~0.4 ms: at most ~100 of them
+
         def chunk(args):
             i, pix = args
             out = _render_pixels(scene, seed, pix, aovs)
             if progress:
-                jax.debug.callback(_progress, i, nchunks, ordered=False)
+                tick = ((i + 1) % every == 0) | (i == nchunks - 1)
+                jax.lax.cond(tick, lambda: jax.debug.callback(_progress, i, nchunks, ordered=False), lambda: None)
             return out
 
         return jax.lax.map(chunk, (jnp.arange(nchunks), pixels))
