@@ -100,7 +100,8 @@ def ray_queries_per_sample(scene) -> int:
     * a diffuse event (scene with diffuse shapes): one shadow ray per light sample;
     * a translucent event: ``sss_samples`` probe rays plus a shadow ray per light sample at
       each probe point; with single scattering one exit ray along the refracted view ray
-      and, per sss sample and light sample, an exit ray plus a shadow ray.
+      and, per single-scattering sample (``single_samples``, default ``sss_samples``) and
+      light sample, an exit ray plus a shadow ray.
     """
     from ._integrator import n_steps
 
@@ -119,7 +120,7 @@ def ray_queries_per_sample(scene) -> int:
         N = s.sss_samples
         per_event += N * (1 + K)
         if any(m.single_scattering for m in scene.structure.materials if m.mtype == "translucent"):
-            per_event += 1 + 2 * N * K
+            per_event += 1 + 2 * (s.single_samples or N) * K
     return nodes + events * per_event
 
 
@@ -329,7 +330,9 @@ def format_result(r: BenchResult) -> str:
         mem += f", device peak {r.device_memory['peak_mb_in_use']:.0f} MB"
     lines = [
         f"{r.scene}: {r.width}x{r.height}, spp {r.spp}, max_depth {s['max_depth']}, light_samples {s['light_samples']}, "
-        f"sss_samples {s['sss_samples']}, sampler {s['sampler']}, branching {s['branching']}, chunk_size {s['chunk_size']}, "
+        f"sss_samples {s['sss_samples']}, single_samples {s.get('single_samples') or s['sss_samples']}, "
+        f"sampler {s['sampler']}, branching {s['branching']}, "
+        f"chunk_size {'auto' if s['chunk_size'] is None else s['chunk_size']}, "
         f"{r.dtype}, {r.backend} x{r.devices} ({r.cpu_count} CPU cores)",
         f"compile      {r.compile_s:8.2f} s  (trace+lower {r.lower_s:.2f} s, XLA {r.xla_compile_s:.2f} s)",
         f"render       {r.render_s:8.4f} s  median of {len(r.times)} (min {r.render_min_s:.4f}, max {max(r.times):.4f})",

@@ -162,10 +162,11 @@ def diffusion(scene: Scene, table, ev, seed, pid):
 
 
 def single(scene: Scene, table, ev, seed, pid):
-    """J01 single scattering S^(1) along the refracted view ray, `sss_samples` samples."""
+    """J01 single scattering S^(1) along the refracted view ray, `single_samples` samples
+    (default `sss_samples`)."""
     dt = scene.dtype
     lay = layout(scene.structure)
-    N = scene.settings.sss_samples
+    N = scene.settings.single_samples or scene.settings.sss_samples
     K = n_random_lights(scene)
     mi, sa, ss, g, ior, mm = _material(scene, ev.slot)
     n_out, _ = _media.current(table, ev.inside)

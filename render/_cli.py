@@ -24,9 +24,11 @@ def add_overrides(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-depth", type=int, help="longest chain of specular bounces")
     g.add_argument("--light-samples", type=int, help="shadow rays per area/environment light")
     g.add_argument("--sss-samples", type=int, help="BSSRDF probe points per translucent hit")
+    g.add_argument("--single-samples", type=int,
+                   help="single-scattering samples per translucent hit (default: --sss-samples)")
     g.add_argument("--sampler", choices=("independent", "stratified", "cmj"), help="pixel sample pattern (default cmj)")
     g.add_argument("--branching", choices=("random", "tree"), help="random Fresnel choice (default) or full ray tree")
-    g.add_argument("--chunk-size", type=int, help="camera rays per chunk (bounds memory; default 65536)")
+    g.add_argument("--chunk-size", type=int, help="camera rays per chunk (bounds memory; default: picked from the scene, see docs/scenes.md)")
     g.add_argument("--float64", action="store_true", help="render in double precision")
     g.add_argument("--devices", type=int, default=None,
                    help="split the pixels over this many devices (CPU: one host device per core)")
@@ -35,7 +37,7 @@ def add_overrides(p: argparse.ArgumentParser) -> None:
 def _overrides(args) -> dict:
     return dict(
         spp=args.spp, seed=args.seed, max_depth=args.max_depth, light_samples=args.light_samples,
-        sss_samples=args.sss_samples, sampler=args.sampler, branching=args.branching, chunk_size=args.chunk_size,
+        sss_samples=args.sss_samples, single_samples=args.single_samples, sampler=args.sampler, branching=args.branching, chunk_size=args.chunk_size,
     )
 
 

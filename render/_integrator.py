@@ -432,7 +432,7 @@ def ray_queries_per_ray(scene: Scene) -> int:
         N = s.sss_samples
         per_event += N * (1 + K)
         if any(m.single_scattering for m in scene.structure.materials if m.mtype == "translucent"):
-            per_event += 1 + 2 * N * K
+            per_event += 1 + 2 * (s.single_samples or N) * K
     steps = 1 if s.branching == "tree" else n_steps(scene)  # a tree: ~one node per leaf
     return steps + per_event
 

@@ -205,7 +205,7 @@ def _type_name(table, valid, source, where, what):
 TOP_KEYS = ("camera", "render", "lights", "materials", "shapes")
 CAMERA_KEYS = ("eye", "look_at", "up", "fov", "width", "height")
 RENDER_KEYS = (
-    "spp", "max_depth", "light_samples", "sss_samples", "seed",
+    "spp", "max_depth", "light_samples", "sss_samples", "single_samples", "seed",
     "sampler", "branching", "chunk_size",
 )
 LIGHT_KEYS = {
@@ -232,6 +232,8 @@ def validate_settings(settings: RenderSettings, source: str = "") -> RenderSetti
     where = "render"
     for key in ("spp", "light_samples", "sss_samples"):
         _integer(getattr(settings, key), source, where, key, minimum=1)
+    if settings.single_samples is not None:
+        _integer(settings.single_samples, source, where, "single_samples", minimum=1)
     # chunk_size: camera rays per chunk, or "auto" (stored as None: the integrator picks
     # it from the scene, render.auto_chunk_size)
     chunk = settings.chunk_size

@@ -138,6 +138,8 @@ class RenderSettings:
     max_depth: int = 8
     light_samples: int = 1
     sss_samples: int = 16
+    # single-scattering samples per translucent hit; None: sss_samples
+    single_samples: int | None = None
     seed: int = 0
     sampler: Literal["independent", "stratified", "cmj"] = "cmj"
     branching: Literal["random", "tree"] = "random"
