@@ -31,7 +31,8 @@ def add_overrides(p: argparse.ArgumentParser) -> None:
     g.add_argument("--chunk-size", type=int, help="camera rays per chunk (bounds memory; default: picked from the scene, see docs/scenes.md)")
     g.add_argument("--float64", action="store_true", help="render in double precision")
     g.add_argument("--devices", type=int, default=None,
-                   help="split the pixels over this many devices (CPU: one host device per core)")
+                   help="split the pixels over this many devices (CPU: one host device per core; "
+                        "render and bench default to every core or GPU)")
 
 
 def _overrides(args) -> dict:
@@ -41,19 +42,32 @@ def _overrides(args) -> dict:
     )
 
 
+ALL_DEVICES_COMMANDS = ("render", "bench")  # where --devices defaults to every core / accelerator
+
+
 def _setup_jax(args) -> None:
+    """Set JAX up for a command: float64, and the devices. `render` and `bench` use every
+    device by default: on a CPU one host device per core (``os.cpu_count()``; XLA reads
+    the flag when its backend starts, so in a process that already started JAX it is
+    the devices there are), on a GPU machine every GPU. Sets ``args.devices``."""
     devices = getattr(args, "devices", None)
-    if devices and devices > 1:
+    if devices is not None and devices < 1:
+        raise UsageError(f"--devices must be >= 1, got {devices}")
+    auto = devices is None and getattr(args, "command", None) in ALL_DEVICES_COMMANDS
+    want = (os.cpu_count() or 1) if auto else devices
+    if want and want > 1:
         # on the CPU, one host device per core: read when jax's backend starts (first use)
         flags = os.environ.get("XLA_FLAGS", "")
         if "xla_force_host_platform_device_count" not in flags:
-            os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={devices}".strip()
+            os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={want}".strip()
     import jax
 
     if getattr(args, "float64", False):
         jax.config.update("jax_enable_x64", True)
     if devices is not None and devices > len(jax.devices()):
         raise UsageError(f"--devices {devices}: only {len(jax.devices())} device(s) available")
+    if auto:
+        args.devices = len(jax.devices())
 
 
 def _load(args):

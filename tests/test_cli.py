@@ -52,3 +52,23 @@ def test_help_for_each_subcommand(capsys):
             main([cmd, "--help"])
         assert e.value.code == 0
     assert "--spp" in capsys.readouterr().out
+
+
+def test_render_and_bench_default_to_every_core(tmp_path):
+    """A fresh `glassmilk bench` (a subprocess: the host device count is fixed when JAX
+    starts) shards over one host device per CPU core unless --devices says otherwise;
+    --devices 0 is refused."""
+    import json
+    import subprocess
+    import sys
+
+    scene = os.path.join(os.path.dirname(__file__), "..", "examples", "scenes", "glass_sphere.toml")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    base = [sys.executable, "-m", "fit._cli", "bench", scene, "--resolution", "8x6", "--spp", "1", "--repeat", "1", "--json"]
+    out = subprocess.run(base, capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["devices"] == (os.cpu_count() or 1)
+    out = subprocess.run(base + ["--devices", "1"], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0 and json.loads(out.stdout)["devices"] == 1
+    out = subprocess.run(base + ["--devices", "0"], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 2 and "--devices must be >= 1" in out.stderr
