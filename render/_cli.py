@@ -269,6 +269,9 @@ def run(parser: argparse.ArgumentParser, argv=None) -> int:
         print(f"glassmilk {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        from . import _progress
+
+        _progress.stop()  # the computation may still be running and reporting
         print(f"glassmilk {args.command}: interrupted", file=sys.stderr)
         return 130
     except Exception as e:  # pragma: no cover - internal errors

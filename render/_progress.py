@@ -12,11 +12,22 @@ def begin(enabled: bool = True) -> None:
     _state["start"] = time.perf_counter()
     _state["enabled"] = enabled
     _state["last"] = -1e9
+    _state["done"] = 0
+
+
+def stop() -> None:
+    """No more progress lines (e.g. after Ctrl-C: the computation may still be running
+    and calling back)."""
+    _state["enabled"] = False
 
 
 def report(done: int, total: int) -> None:
-    if not _state["enabled"]:
+    """Chunk `done` of `total` finished. With several devices each reports its own
+    chunks (the same `total` per device); only progress past the furthest reported
+    counts, so lines stay monotone and the last one is printed once."""
+    if not _state["enabled"] or done <= _state.get("done", 0):
         return
+    _state["done"] = done
     if _state["start"] is None:
         _state["start"] = time.perf_counter()
     elapsed = time.perf_counter() - _state["start"]

@@ -1,6 +1,6 @@
 """Fuzzing the scene loader: whatever the document, `scene_from_dict` and `load_scene`
-return a Scene or raise `render.SceneError`, never any other exception (nor a warning,
-which pytest turns into an error here).
+return a Scene or raise `render.SceneError`, never any other exception (nor a warning
+other than the dipole-validity one, which pytest turns into an error here).
 
 Documents are random nested tables of valid keys mixed with junk and values of every TOML
 type, plausible scenes with random fields, mutations of the example scenes (a key
@@ -16,6 +16,7 @@ import math
 import pathlib
 import re
 import tomllib
+import warnings
 
 import jax.numpy as jnp
 import pytest
@@ -133,7 +134,7 @@ VALID = {
     **{k: _colour for k in ("intensity", "irradiance", "radiance", "albedo", "reflectance", "absorption", "sigma_a", "sigma_s")},
     "fov": st.floats(1, 179), "width": st.integers(1, 64), "height": st.floats(0.01, 5),
     "spp": st.integers(1, 8), "max_depth": st.integers(0, 8), "light_samples": st.integers(1, 4),
-    "sss_samples": st.integers(1, 8), "seed": st.integers(0, 2**40), "chunk_size": st.integers(1, 4096),
+    "sss_samples": st.integers(1, 8), "single_samples": st.integers(1, 8), "seed": st.integers(0, 2**40), "chunk_size": st.integers(1, 4096),
     "sampler": st.sampled_from(["independent", "stratified", "cmj"]),
     "branching": st.sampled_from(["random", "tree"]),
     "g": st.one_of(st.floats(-0.99, 0.99), st.lists(st.floats(-0.99, 0.99), min_size=3, max_size=3)),
@@ -255,9 +256,14 @@ def mutated_examples(draw):
 
 # -- the property -----------------------------------------------------------------------
 def outcome(fn):
-    """'ok' or the SceneError message; any other exception propagates and fails the test."""
+    """'ok' or the SceneError message; any other exception propagates and fails the test,
+    and so does any warning except `render.DipoleValidityWarning` (a valid scene with an
+    optically thin translucent solid is warned about, once per material and file: whether
+    it fires here depends on what ran before)."""
     try:
-        scene = fn()
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=render.DipoleValidityWarning)
+            scene = fn()
     except render.SceneError as e:
         assert str(e), "a SceneError must say what is wrong"
         return "error"
