@@ -105,5 +105,20 @@ def main(argv=None) -> int:
     return run(parser, argv)
 
 
+def entry() -> None:
+    """The `glassmilk` console script: `main`, then exit with its status. After Ctrl-C
+    (status 130) a render may still be running on XLA's threads; a normal interpreter
+    exit would then tear down under them (std::terminate, SIGABRT), so the process ends
+    at once with os._exit after flushing its output."""
+    import os
+
+    rc = main()
+    if rc == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

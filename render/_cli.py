@@ -1,5 +1,5 @@
 """The `glassmilk` command line: the forward-rendering subcommands (render, bench, trace).
-The console script itself is `fit._cli.main`, which adds `fit` on top.
+The console script itself is `fit._cli.entry` (`fit._cli.main` adds `fit` on top).
 
 Exit status: 0 on success, 2 on bad input (with a one-line message), 1 on an internal
 error, 130 when interrupted (Ctrl-C), 141 when stdout was closed (``| head``).
@@ -283,7 +283,7 @@ def run(parser: argparse.ArgumentParser, argv=None) -> int:
 
 
 def main(argv=None) -> int:
-    """Forward rendering commands only (the `glassmilk` console script is fit._cli.main)."""
+    """Forward rendering commands only (the `glassmilk` console script is fit._cli.entry)."""
     parser, _ = build_parser()
     return run(parser, argv)
 

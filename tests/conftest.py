@@ -13,3 +13,13 @@ def getkey():
     counter = itertools.count()
     base = jr.PRNGKey(0)
     return lambda: jr.fold_in(base, next(counter))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Drop JAX's compiled programs after each test module. Every XLA CPU executable
+    holds memory mappings of its own; a process that keeps all of the suite's programs
+    alive passes Linux's vm.max_map_count (65530 by default) and then crashes inside
+    XLA's compiler (a segfault, not an error)."""
+    yield
+    jax.clear_caches()
