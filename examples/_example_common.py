@@ -97,3 +97,42 @@ def script_main(main) -> None:
     """`if __name__ == "__main__": script_main(main)`: exit status 0 on success."""
     main(sys.argv[1:])
     sys.exit(0)
+
+
+# -- the fitting examples (fit_milk, fit_marble) --------------------------------------------
+def fit_settings(args) -> dict:
+    """Render settings of a fitting example: the fit's samples (tiny with --quick), with
+    --spp / --seed applied."""
+    settings = dict(spp=2, sss_samples=4, light_samples=1) if args.quick else dict(spp=16, sss_samples=32, light_samples=1)
+    if args.spp is not None:
+        settings["spp"] = args.spp
+    if args.seed is not None:
+        settings["seed"] = args.seed
+    return settings
+
+
+def report_fit(name: str, res, material: str, sa_true, ss_true, args, source: str, t0: float) -> dict:
+    """Print the recovered against the true coefficients (with standard errors and z),
+    write NAME.png (target | fit | difference), NAME_loss.png, NAME.exr (the fitted
+    render) and NAME.toml (the fitted material) into --out; return their paths, the result
+    and the time since `t0`."""
+    import fit
+    from render._image_io import write_image
+
+    m = res.materials[material]
+    print(res.summary())
+    print(f"{'':10}{'channel':>8}{'true':>12}{'fitted':>12}{'+-':>10}{'error':>9}{'z':>7}")
+    for key, val, err, tru in (("sigma_a", m.sigma_a, m.sigma_a_err, sa_true), ("sigma_s", m.sigma_s, m.sigma_s_err, ss_true)):
+        for c, ch in enumerate("RGB"):
+            print(f"{key:10}{ch:>8}{tru[c]:12.5g}{val[c]:12.5g}{err[c]:10.2g}{100 * (val[c] / tru[c] - 1):8.2f}%"
+                  f"{(val[c] - tru[c]) / err[c]:7.2f}")
+    os.makedirs(args.out, exist_ok=True)
+    paths = {k: os.path.join(args.out, f"{name}{suffix}") for k, suffix in
+             (("png", ".png"), ("loss", "_loss.png"), ("exr", ".exr"), ("toml", ".toml"))}
+    fit.side_by_side(paths["png"], res)
+    fit.loss_curve(paths["loss"], res)
+    write_image(paths["exr"], res.images[0])
+    fit.write_fitted_toml(paths["toml"], res, source=source)
+    seconds = time.perf_counter() - t0
+    print(f"{name}: done in {seconds:.1f} s (compile included); wrote {', '.join(paths.values())}", flush=True)
+    return {**paths, "result": res, "seconds": seconds, "true": (sa_true, ss_true)}

@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from _example_common import SCENES, parser, script_main
+from _example_common import SCENES, fit_settings, parser, report_fit, script_main
 
 MATERIAL = "marble_mid"
 
@@ -33,19 +33,13 @@ def main(argv=None):
     p.add_argument("--max-steps", type=int, help="solver steps (default 60, 3 with --quick)")
     args = p.parse_args(argv)
 
-    import jax
     import jax.numpy as jnp
 
     import fit
     import render
-    from render._image_io import write_image
 
     t0 = time.perf_counter()
-    settings = dict(spp=2, sss_samples=4, light_samples=1) if args.quick else dict(spp=16, sss_samples=32, light_samples=1)
-    if args.spp is not None:
-        settings["spp"] = args.spp
-    if args.seed is not None:
-        settings["seed"] = args.seed
+    settings = fit_settings(args)
     scene = render.load_scene(os.path.join(SCENES, "marble_scales.toml"), dtype=jnp.float32, **settings)
     k = 8 if args.quick else 4
     scene = scene.with_camera(width=scene.camera.width // k, height=scene.camera.height // k)
@@ -71,27 +65,7 @@ def main(argv=None):
           f"start: every coefficient x2", flush=True)
     res = fit.fit_materials(scene, target, MATERIAL, init=init, solver=args.solver, max_steps=steps,
                             resample=2 if (args.noisy or args.target) else 0)
-    m = res.materials[MATERIAL]
-    print(res.summary())
-    print(f"{'':10}{'channel':>8}{'true':>12}{'fitted':>12}{'+-':>10}{'error':>9}")
-    for key, val, err, tru in (("sigma_a", m.sigma_a, m.sigma_a_err, sa_true), ("sigma_s", m.sigma_s, m.sigma_s_err, ss_true)):
-        for c, name in enumerate("RGB"):
-            print(f"{key:10}{name:>8}{tru[c]:12.5g}{val[c]:12.5g}{err[c]:10.2g}{100 * (val[c] / tru[c] - 1):8.2f}%")
-    os.makedirs(args.out, exist_ok=True)
-    paths = {
-        "png": os.path.join(args.out, "fit_marble.png"),
-        "loss": os.path.join(args.out, "fit_marble_loss.png"),
-        "exr": os.path.join(args.out, "fit_marble.exr"),
-        "toml": os.path.join(args.out, "fit_marble.toml"),
-    }
-    fit.side_by_side(paths["png"], res)
-    fit.loss_curve(paths["loss"], res)
-    write_image(paths["exr"], res.images[0])
-    fit.write_fitted_toml(paths["toml"], res, source="examples/scenes/marble_scales.toml")
-    seconds = time.perf_counter() - t0
-    print(f"fit_marble: done in {seconds:.1f} s (compile included); wrote {', '.join(paths.values())}", flush=True)
-    return {**paths, "result": res, "seconds": seconds, "true": (sa_true, ss_true)}
-
+    return report_fit("fit_marble", res, MATERIAL, sa_true, ss_true, args, "examples/scenes/marble_scales.toml", t0)
 
 if __name__ == "__main__":
     script_main(main)

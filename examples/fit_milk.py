@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from _example_common import SCENES, parser, script_main
+from _example_common import SCENES, fit_settings, parser, report_fit, script_main
 
 MATERIAL = "milk"
 
@@ -34,14 +34,9 @@ def main(argv=None):
     import dipole
     import fit
     import render
-    from render._image_io import write_image
 
     t0 = time.perf_counter()
-    settings = dict(spp=2, sss_samples=4, light_samples=1) if args.quick else dict(spp=16, sss_samples=32, light_samples=1)
-    if args.spp is not None:
-        settings["spp"] = args.spp
-    if args.seed is not None:
-        settings["seed"] = args.seed
+    settings = fit_settings(args)
     scene = render.load_scene(os.path.join(SCENES, "milk_sphere.toml"), dtype=jnp.float32, **settings)
     size = 8 if args.quick else 32
     scene = scene.with_camera(width=size, height=size)
@@ -55,28 +50,7 @@ def main(argv=None):
           f"target: skim milk at {4 * st.spp} spp, start: whole milk", flush=True)
     res = fit.fit_materials(scene, target, MATERIAL, solver=args.solver, max_steps=steps,
                             resample=0 if args.quick else 2)
-    m = res.materials[MATERIAL]
-    print(res.summary())
-    print(f"{'':10}{'channel':>8}{'true':>12}{'fitted':>12}{'+-':>10}{'error':>9}{'z':>7}")
-    for key, val, err, tru in (("sigma_a", m.sigma_a, m.sigma_a_err, sa_true), ("sigma_s", m.sigma_s, m.sigma_s_err, ss_true)):
-        for c, name in enumerate("RGB"):
-            print(f"{key:10}{name:>8}{tru[c]:12.5g}{val[c]:12.5g}{err[c]:10.2g}{100 * (val[c] / tru[c] - 1):8.2f}%"
-                  f"{(val[c] - tru[c]) / err[c]:7.2f}")
-    os.makedirs(args.out, exist_ok=True)
-    paths = {
-        "png": os.path.join(args.out, "fit_milk.png"),
-        "loss": os.path.join(args.out, "fit_milk_loss.png"),
-        "exr": os.path.join(args.out, "fit_milk.exr"),
-        "toml": os.path.join(args.out, "fit_milk.toml"),
-    }
-    fit.side_by_side(paths["png"], res)
-    fit.loss_curve(paths["loss"], res)
-    write_image(paths["exr"], res.images[0])
-    fit.write_fitted_toml(paths["toml"], res, source="examples/scenes/milk_sphere.toml")
-    seconds = time.perf_counter() - t0
-    print(f"fit_milk: done in {seconds:.1f} s (compile included); wrote {', '.join(paths.values())}", flush=True)
-    return {**paths, "result": res, "seconds": seconds, "true": (sa_true, ss_true)}
-
+    return report_fit("fit_milk", res, MATERIAL, sa_true, ss_true, args, "examples/scenes/milk_sphere.toml", t0)
 
 if __name__ == "__main__":
     script_main(main)
