@@ -103,24 +103,15 @@ def ray_queries_per_sample(scene) -> int:
       and, per single-scattering sample (``single_samples``, default ``sss_samples``) and
       light sample, an exit ray plus a shadow ray.
     """
-    from ._integrator import n_steps
+    from ._integrator import n_steps, ray_queries_per_event
 
-    s = scene.settings
     steps = n_steps(scene)
-    K = n_light_samples(scene)
-    if s.branching == "tree":
+    if scene.settings.branching == "tree":
         nodes = 2**steps - 1
         events = nodes
     else:
         nodes, events = steps, 1
-    per_event = 0
-    if scene.structure.has("diffuse"):
-        per_event += K
-    if scene.structure.has("translucent"):
-        N = s.sss_samples
-        per_event += N * (1 + K)
-        if any(m.single_scattering for m in scene.structure.materials if m.mtype == "translucent"):
-            per_event += 1 + 2 * (s.single_samples or N) * K
+    per_event = ray_queries_per_event(scene)
     return nodes + events * per_event
 
 

@@ -416,14 +416,12 @@ AUTO_CHUNK_MIN = 16  # camera rays
 AUTO_CHUNK_MAX = 65536  # camera rays: the fixed default before the automatic one
 
 
-def ray_queries_per_ray(scene: Scene) -> int:
-    """Ray-scene intersection queries the fixed-shape program runs per camera ray (one
-    path of a camera sample; with branching="tree", per leaf of its ray tree): a
-    `nearest_hit` per path step, and per terminal event one shadow ray per light sample
-    at a diffuse hit, and at a translucent hit sss_samples probe rays, each with a shadow
-    ray per light sample, plus, with single scattering, one exit ray and an exit and a
-    shadow ray per sss sample and light sample (render._bench.ray_queries_per_sample
-    counts the same per camera sample)."""
+def ray_queries_per_event(scene: Scene) -> int:
+    """Ray-scene intersection queries of one terminal event's shading (masked lanes
+    included: the program is fixed-shape): one shadow ray per light sample at a diffuse
+    hit; at a translucent hit sss_samples probe rays, each with a shadow ray per light
+    sample, plus, with single scattering, one exit ray and an exit and a shadow ray per
+    single-scattering sample and light sample."""
     s = scene.settings
     lights = scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0]
     K = lights + n_random_lights(scene)
@@ -433,8 +431,15 @@ def ray_queries_per_ray(scene: Scene) -> int:
         per_event += N * (1 + K)
         if any(m.single_scattering for m in scene.structure.materials if m.mtype == "translucent"):
             per_event += 1 + 2 * (s.single_samples or N) * K
-    steps = 1 if s.branching == "tree" else n_steps(scene)  # a tree: ~one node per leaf
-    return steps + per_event
+    return per_event
+
+
+def ray_queries_per_ray(scene: Scene) -> int:
+    """Ray-scene intersection queries the fixed-shape program runs per camera ray (one
+    path of a camera sample; with branching="tree", per leaf of its ray tree): a
+    `nearest_hit` per path step and one terminal event (`ray_queries_per_event`)."""
+    steps = 1 if scene.settings.branching == "tree" else n_steps(scene)  # a tree: ~one node per leaf
+    return steps + ray_queries_per_event(scene)
 
 
 def auto_chunk_size(scene: Scene, backend: str | None = None) -> int:

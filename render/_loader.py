@@ -243,7 +243,6 @@ def validate_settings(settings: RenderSettings, source: str = "") -> RenderSetti
         if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
             _fail(source, where, f'chunk_size must be a positive integer (camera rays per chunk) or "auto", '
                   f"got {_kind_of(chunk)} ({_show(chunk)})")
-        _integer(chunk, source, where, "chunk_size", minimum=1)
     _integer(settings.max_depth, source, where, "max_depth", minimum=0)
     _integer(settings.seed, source, where, "seed", minimum=0)
     for key, valid in (("sampler", SAMPLERS), ("branching", BRANCHING)):
