@@ -250,7 +250,6 @@ def fit_materials(
     progress: Callable[[int, float, float], None] | None = None,
     resample: int = 2,
     resample_tol: float = 1e-3,
-    freeze_sampling: bool = True,
 ) -> FitResult:
     """Fit sigma_a and sigma_s (RGB, 1/mm) of translucent `materials` so that renders of
     `scene` match `targets`.
@@ -343,8 +342,7 @@ def fit_materials(
         stage = stages[si]
         i_run += 1
         s_scenes, s_tgts, s_masks = _stage_inputs(scenes, tgts, masks, stage, tnames)
-        if freeze_sampling:
-            s_scenes = _freeze_sampling(s_scenes, y, names)
+        s_scenes = _freeze_sampling(s_scenes, y, names)
         args = _make_args(s_scenes, keys, s_tgts, s_masks, names, fit_exposure)
         rec = _Recorder(progress)
         _RECORDERS.append(rec)
@@ -377,7 +375,7 @@ def fit_materials(
         # the last stage again, with the sampling frozen at the new solution, until the
         # solution stops moving (`resample_tol`, in log units) or `resample` rounds are spent
         change = float(np.max(np.abs(np.asarray(ravel_pytree(y)[0]) - np.asarray(ravel_pytree(y_before)[0]))))
-        if freeze_sampling and si == len(stages) - 1 and rnd < resample and change > resample_tol:
+        if si == len(stages) - 1 and rnd < resample and change > resample_tol:
             runs.append((si, rnd + 1))
 
     args, res, jac, imgs, s_tgts, s_masks, step_time, ok, msg = last
