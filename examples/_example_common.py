@@ -63,7 +63,7 @@ def render_and_write(name: str, scene, args, *, exposure: float = 0.0) -> dict:
     import numpy as np
 
     import render
-    from render._image_io import write_image
+    from render import write_image
 
     os.makedirs(args.out, exist_ok=True)
     s, cam = scene.settings, scene.camera
@@ -117,7 +117,7 @@ def report_fit(name: str, res, material: str, sa_true, ss_true, args, source: st
     render) and NAME.toml (the fitted material) into --out; return their paths, the result
     and the time since `t0`."""
     import fit
-    from render._image_io import write_image
+    from render import write_image
 
     m = res.materials[material]
     print(res.summary())

@@ -37,7 +37,7 @@ def main(argv=None):
     import jax.numpy as jnp
 
     import render
-    from render._image_io import write_image
+    from render import write_image
 
     scene = load("milk_sphere.toml", args, sss_samples=16)
     key = jax.random.key(scene.settings.seed)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import difflib
 import math
 import os
+import re
 import tomllib
 from typing import Any
 
@@ -45,10 +46,25 @@ class SceneError(ValueError):
     """A scene file or dictionary that does not follow the scene contract."""
 
 
+def _ordinal(n: int) -> str:
+    return f"{n}{'th' if 10 <= n % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(n % 10, 'th')}"
+
+
+def _index_note(text: str) -> str:
+    """For a message that names [[shapes]] or [[lights]] tables by index (which counts
+    from 0), the note that says which tables they are: `` (indices count from 0:
+    shapes[2] is the 3rd [[shapes]] table)``; empty when it names none."""
+    seen = list(dict.fromkeys(re.findall(r"\[(shapes|lights)\[(\d+)\]\]", text)))
+    if not seen:
+        return ""
+    parts = [f"{kind}[{i}] is the {_ordinal(int(i) + 1)} [[{kind}]] table" for kind, i in seen]
+    return f" (indices count from 0: {', '.join(parts)})"
+
+
 def _fail(source: str, where: str, msg: str):
     prefix = f"{source}: " if source else ""
     loc = f"[{where}] " if where else ""
-    raise SceneError(f"{prefix}{loc}{msg}")
+    raise SceneError(f"{prefix}{loc}{msg}{_index_note(loc + msg)}")
 
 
 def _suggest(word, valid) -> str:
@@ -571,6 +587,7 @@ def _scene_from_dict(data, source, dtype, overrides) -> Scene:
         has_environment=bool(env),
         source=source,
     )
+    _warn_opaque_overlap(in_order, source)
     return scene
 
 
@@ -618,6 +635,82 @@ class DipoleValidityWarning(UserWarning):
     """A translucent object outside the dipole's range of validity."""
 
 
+class SceneWarning(UserWarning):
+    """A scene that loads but breaks a rule of docs/scenes.md whose result is undefined
+    (an opaque solid overlapping another solid)."""
+
+
+OPAQUE = ("diffuse", "mirror")
+
+
+def _penetration(kind_a, a, kind_b, b) -> float | None:
+    """How deep two solids overlap (scene units; > 0 when they do), or None where it is
+    not cheap to say (two planes, non-parallel cylinders). For a solid and a plane: how
+    far the solid reaches behind the plane's surface; for two solids: the smallest
+    distance one must move along the line between them (between their axes, or along
+    their common axis) to part them, a lower bound where one centre is inside the other."""
+    order = ("sphere", "plane", "cylinder")
+    if order.index(kind_a) > order.index(kind_b):
+        kind_a, a, kind_b, b = kind_b, b, kind_a, a
+    if kind_a == "plane" and kind_b == "plane":
+        return None  # two walls' half-spaces always meet; their surfaces only cross
+    if kind_a == "sphere" and kind_b == "sphere":
+        return a["radius"] + b["radius"] - float(np.linalg.norm(a["center"] - b["center"]))
+    if kind_a == "sphere" and kind_b == "plane":
+        return a["radius"] - float(np.dot(a["center"] - b["point"], b["normal"]))
+    if kind_a == "sphere" and kind_b == "cylinder":
+        rel = a["center"] - b["base"]
+        z = float(np.dot(rel, b["axis"]))
+        rho = float(np.linalg.norm(rel - z * b["axis"]))
+        dr, dz = max(rho - b["radius"], 0.0), max(-z, z - b["height"], 0.0)
+        return a["radius"] - math.hypot(dr, dz)
+    if kind_a == "plane" and kind_b == "cylinder":
+        na = float(np.dot(a["normal"], b["axis"]))
+        low = (float(np.dot(b["base"] - a["point"], a["normal"])) + min(0.0, b["height"] * na)
+               - b["radius"] * math.sqrt(max(0.0, 1 - na * na)))
+        return -low
+    if np.linalg.norm(np.cross(a["axis"], b["axis"])) > 1e-9:
+        return None
+    sign = 1.0 if np.dot(a["axis"], b["axis"]) > 0 else -1.0
+    rel = b["base"] - a["base"]
+    z = float(np.dot(rel, a["axis"]))
+    lo_b, hi_b = sorted((z, z + sign * b["height"]))
+    axial = min(a["height"], hi_b) - max(0.0, lo_b)
+    radial = a["radius"] + b["radius"] - float(np.linalg.norm(rel - z * a["axis"]))
+    return min(axial, radial)
+
+
+def _size(kind, p) -> float:
+    return float(p["radius"]) if kind == "sphere" else float(max(p["radius"], p["height"])) if kind == "cylinder" else 0.0
+
+
+def _warn_opaque_overlap(shapes: list[tuple[str, ShapeInfo, dict]], source: str) -> None:
+    """Warn (`SceneWarning`) for every solid that overlaps an opaque one (a diffuse or
+    mirror sphere, cylinder or plane's half-space): docs/scenes.md leaves the result
+    undefined (a glass sphere sunk into a diffuse floor has a floor inside it). Touching
+    (within 1e-9 of the solids' size) is not an overlap; two planes are not checked."""
+    import warnings
+
+    for i, (wa, a, pa) in enumerate(shapes):
+        for wb, b, pb in shapes[i + 1:]:
+            if a.mtype not in OPAQUE and b.mtype not in OPAQUE:
+                continue
+            depth = _penetration(a.kind, pa, b.kind, pb)
+            if depth is None or not depth > 1e-9 * max(1.0, _size(a.kind, pa), _size(b.kind, pb)):
+                continue
+            # name the solid that sinks: the one that is not a plane, else the later one
+            (ws, s), (wo, o) = ((wb, b), (wa, a)) if a.kind == "plane" or b.kind != "plane" else ((wa, a), (wb, b))
+            into = "behind the surface of" if o.kind == "plane" else "into"
+            opaque = "opaque " if o.mtype in OPAQUE else ""
+            text = (f"[{ws}] {s.kind} of material {s.material!r} reaches {depth:.4g} units {into} [{wo}] "
+                    f"{o.kind} of {opaque}material {o.material!r}")
+            warnings.warn(
+                f"{source}: {text}; opaque solids must not overlap other solids (docs/scenes.md: the result "
+                f"is undefined): move it out by {depth:.4g} (an object standing on a plane is placed a hair "
+                f"above it, e.g. 0.01){_index_note(text)}",
+                SceneWarning, stacklevel=4)
+
+
 _WARNED: set = set()
 
 
@@ -650,7 +743,7 @@ def _warn_thin(shapes, materials, source: str) -> None:
             warnings.warn(
                 f"{source}: [{where}] material {info.material!r} is optically thin here "
                 f"(size x sigma_t' = {depth:.3g} < 1): the dipole assumes a semi-infinite medium and "
-                f"is not valid; expect too much light", DipoleValidityWarning, stacklevel=3)
+                f"is not valid; expect too much light{_index_note(f'[{where}]')}", DipoleValidityWarning, stacklevel=3)
 
 
 def _check_priorities(shapes: list[tuple[str, ShapeInfo, dict]], source: str) -> None:

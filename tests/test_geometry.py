@@ -594,6 +594,7 @@ def test_cylinder_rims_and_axis_rays(dtype):
 # -- a mixed scene against the brute-force reference ------------------------------------
 @pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: jnp.dtype(d).name)
 @pytest.mark.parametrize("seed", range(2))
+@pytest.mark.filterwarnings("ignore::render.SceneWarning")  # random solids may sink into the floor: intersections only
 def test_nearest_hit_matches_reference(dtype, seed):
     need(dtype)
     rng = np.random.RandomState(seed)

@@ -257,7 +257,8 @@ def test_overlapping_media_priorities():
     scene(sphere([0, 0, 0], 1.0), sphere([2.5, 0, 0], 1.0))  # apart
     scene(sphere([0, 0, 0], 1.0), sphere([2.0, 0, 0], 1.0))  # touching
     scene(sphere([0, 0, 0], 1.0), sphere([0.5, 0, 0], 1.0, priority=1))  # ordered
-    scene(sphere([0, 0, 0], 1.0, "white"), sphere([0.5, 0, 0], 1.0, "white"))  # opaque: undefined, allowed
+    with pytest.warns(render.SceneWarning, match="reaches 1.5 units into"):  # opaque: undefined, allowed
+        scene(sphere([0, 0, 0], 1.0, "white"), sphere([0.5, 0, 0], 1.0, "white"))
     scene(cylinder([0, 0, 0], up, 1.0, 1.0), cylinder([0, 1.5, 0], up, 1.0, 1.0))  # stacked, apart
     scene(cylinder([0, 0, 0], up, 1.0, 1.0), cylinder([0, 0, 0], [1.0, 0, 0], 1.0, 1.0))  # crossing: not checked
     scene(sphere([0, 2.5, 0], 1.0), plane([0, 0, 0], up))  # above the water line

@@ -259,10 +259,12 @@ def outcome(fn):
     """'ok' or the SceneError message; any other exception propagates and fails the test,
     and so does any warning except `render.DipoleValidityWarning` (a valid scene with an
     optically thin translucent solid is warned about, once per material and file: whether
-    it fires here depends on what ran before)."""
+    it fires here depends on what ran before) and `render.SceneWarning` (random solids
+    overlap opaque ones)."""
     try:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=render.DipoleValidityWarning)
+            warnings.filterwarnings("ignore", category=render.SceneWarning)
             scene = fn()
     except render.SceneError as e:
         assert str(e), "a SceneError must say what is wrong"
