@@ -1,5 +1,6 @@
 """Forward rendering of glass, water, milk and marble: scenes, geometry, transport."""
 
+from . import distributed as distributed
 from ._image_io import ImageError as ImageError, read_image as read_image, write_image as write_image
 from ._integrator import render as render
 from ._loader import (

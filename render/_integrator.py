@@ -533,10 +533,16 @@ def render(scene: Scene, key=None, *, progress: bool = False, aovs: bool = False
 
     ``devices``: how many of `jax.devices()` share the pixels (None: all of them). Each
     device renders a contiguous block of pixels; the image is the same as on one device.
+    Under several processes (`render.distributed.initialize`), None spreads the pixels
+    over every process's devices and returns a global array: collect it with
+    `render.distributed.gather`.
     """
     if key is None:
         key = jax.random.key(scene.settings.seed)
     n = len(jax.devices()) if devices is None else int(devices)
     if not 1 <= n <= len(jax.devices()):
         raise ValueError(f"devices must be between 1 and {len(jax.devices())}, got {devices}")
+    if jax.process_count() > 1 and n not in (1, len(jax.devices())):
+        raise ValueError(f"with {jax.process_count()} processes, devices must be None (every process's devices, "
+                         f"{len(jax.devices())}) or 1 (this process alone), got {devices}")
     return _render(scene, key, progress, aovs, n)
