@@ -40,9 +40,10 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     Call it in every process before anything else uses JAX (before the first render, scene
     load with arrays, or `jax.devices()`). ``coordinator`` is ``HOST:PORT`` of process 0
     (which starts the coordinator service there), ``num_processes`` the number of
-    processes and ``process_id`` this one's index, 0 to num_processes - 1. All three None:
-    read from the cluster's environment as `jax.distributed.initialize` does (SLURM, Open
-    MPI, TPU pods); ``num_processes=1`` with no coordinator is a plain single process.
+    processes and ``process_id`` this one's index, 0 to num_processes - 1 (the coordinator
+    may come from ``JAX_COORDINATOR_ADDRESS`` instead). All three None: read from the
+    cluster's environment as `jax.distributed.initialize` does (SLURM, Open MPI, TPU
+    pods); ``num_processes=1`` with no coordinator is a plain single process.
 
     ``cpu_devices``: on a CPU, how many host devices this process shows (one per core it
     may use; JAX's default is one). GPUs: every local GPU, or under SLURM one per task.
@@ -50,6 +51,8 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     Raises `DistributedError` for a malformed address, inconsistent counts, JAX already
     started in this process, or a coordinator that cannot be reached in ``timeout_s``.
     """
+    if coordinator is None and num_processes is not None:
+        coordinator = os.environ.get("JAX_COORDINATOR_ADDRESS") or None
     given = [v is not None for v in (coordinator, num_processes, process_id)]
     if num_processes is not None:
         if not isinstance(num_processes, int) or isinstance(num_processes, bool) or num_processes < 1:

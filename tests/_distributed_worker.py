@@ -1,9 +1,10 @@
 """One process of a distributed render, started by tests/test_distributed.py (and
 benchmarks/distributed.py): joins the runtime, renders the scenes of `scenes()` over
 every process's devices, and process 0 writes the gathered images to an .npz file.
+With NUM_PROCESSES 1 it is a plain process with --cpu-devices devices (the reference).
 
     python tests/_distributed_worker.py COORDINATOR NUM_PROCESSES PROCESS_ID OUT.npz
-        [--scenes NAME,NAME] [--size test|full] [--repeat K] [--x64]
+        [--scenes NAME,NAME] [--size test|full] [--repeat K] [--cpu-devices D] [--x64]
 """
 
 from __future__ import annotations
@@ -40,10 +41,12 @@ def main(argv=None) -> int:
     repeat = int(argv[argv.index("--repeat") + 1]) if "--repeat" in argv else 0
     size = argv[argv.index("--size") + 1] if "--size" in argv else "test"
     names = argv[argv.index("--scenes") + 1].split(",") if "--scenes" in argv else None
+    cpu_devices = int(argv[argv.index("--cpu-devices") + 1]) if "--cpu-devices" in argv else 1
     sys.path.insert(0, ROOT)
     import render
 
-    render.distributed.initialize(coordinator, n, pid, cpu_devices=1, timeout_s=120)
+    # one process: a plain one, no runtime to join (the coordinator is not used)
+    render.distributed.initialize(coordinator if n > 1 else None, n, pid, cpu_devices=cpu_devices, timeout_s=120)
     import jax
     import numpy as np
 

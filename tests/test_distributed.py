@@ -1,10 +1,12 @@
 """Two processes on this machine, joined by JAX's distributed runtime (CPU collectives,
-gloo), render one image over both processes' devices: it equals the single-process
-render bit for bit (random numbers depend only on the pixel and sample index)."""
+gloo), render one image over both processes' devices: it equals, bit for bit, the image
+one process renders over as many devices (the same blocks of pixels per device; random
+numbers depend only on the pixel and sample index). One process on one device gives the
+same image up to float rounding (tests/test_render_aov.py: the sharded program may round
+differently, by an ulp in a few pixels)."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import socket
 import subprocess
@@ -20,36 +22,31 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 WORKER = os.path.join(HERE, "_distributed_worker.py")
 
 
-def _worker_module():
-    spec = importlib.util.spec_from_file_location("_distributed_worker", WORKER)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def run_processes(n: int, out: str, *extra: str, timeout: float = 600) -> None:
-    """Start `n` worker processes on localhost and wait for all of them; fail with their
-    output if any fails or they do not finish in `timeout` seconds."""
+def start(n: int, out: str, *extra: str) -> list[subprocess.Popen]:
+    """`n` worker processes on localhost (one runtime; n = 1: a plain process)."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([os.path.join(HERE, ".."), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     env["JAX_PLATFORMS"] = "cpu"
-    env.pop("XLA_FLAGS", None)  # one host device per process (the worker asks for it)
+    env.pop("XLA_FLAGS", None)  # the worker sets its device count itself (--cpu-devices)
     coordinator = f"127.0.0.1:{_free_port()}"
-    procs = [subprocess.Popen([sys.executable, WORKER, coordinator, str(n), str(i), out, *extra], env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(n)]
+    return [subprocess.Popen([sys.executable, WORKER, coordinator, str(n), str(i), out, *extra], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(n)]
+
+
+def wait(procs: list[subprocess.Popen], timeout: float = 600) -> None:
+    """Wait for every process; fail with their output if any fails or they do not finish
+    within `timeout` seconds."""
     outputs = []
     try:
         for p in procs:
             outputs.append(p.communicate(timeout=timeout)[0])
     except subprocess.TimeoutExpired:
-        for p in procs:
-            p.kill()
         pytest.fail(f"distributed workers did not finish in {timeout} s")
     finally:
         for p in procs:
@@ -57,38 +54,26 @@ def run_processes(n: int, out: str, *extra: str, timeout: float = 600) -> None:
                 p.kill()
                 p.wait()
     codes = [p.returncode for p in procs]
-    assert codes == [0] * n, "\n\n".join(f"process {i} (exit {c}):\n{o[-3000:]}" for i, (c, o) in enumerate(zip(codes, outputs)))
+    assert codes == [0] * len(procs), "\n\n".join(
+        f"process {i} (exit {c}):\n{o[-3000:]}" for i, (c, o) in enumerate(zip(codes, outputs)))
 
 
 def check_two_processes(tmp_path, names):
-    """Render the worker's scenes `names` on two processes and here on one: bit for bit."""
-    import threading
-
-    out = str(tmp_path / "two.npz")
+    """The worker's scenes `names` on two processes of one device each, and on one process
+    of two devices (both at once): the same images, bit for bit."""
     extra = ["--scenes", ",".join(names)] + (["--x64"] if jax.config.jax_enable_x64 else [])
-    errors = []
-
-    def go():
-        try:
-            run_processes(2, out, *extra)
-        except BaseException as e:  # noqa: BLE001 - re-raised below
-            errors.append(e)
-
-    # the workers compile while this process renders the reference
-    t = threading.Thread(target=go)
-    t.start()
-    scenes = _worker_module().scenes()
-    reference = {name: np.asarray(render.render(scenes[name], devices=1)) for name in names}
-    t.join()
-    if errors:
-        raise errors[0]
-    got = np.load(out)
+    two, one = str(tmp_path / "two.npz"), str(tmp_path / "one.npz")
+    procs = start(2, two, *extra, "--cpu-devices", "1")
+    procs += start(1, one, *extra, "--cpu-devices", "2")
+    wait(procs)
+    got, ref = np.load(two), np.load(one)
     assert int(got["processes"]) == 2 and int(got["devices"]) == 2
-    for name, ref in reference.items():
-        img = got[name]
-        assert img.shape == ref.shape and img.dtype == ref.dtype
-        assert np.all(np.isfinite(ref)) and ref.mean() > 1e-3, f"{name}: a black reference proves nothing"
-        np.testing.assert_array_equal(img, ref, err_msg=f"{name}: two processes differ from one")
+    assert int(ref["processes"]) == 1 and int(ref["devices"]) == 2
+    for name in names:
+        img, expected = got[name], ref[name]
+        assert img.shape == expected.shape and img.dtype == expected.dtype == np.float32
+        assert np.all(np.isfinite(expected)) and expected.mean() > 1e-3, f"{name}: a black image proves nothing"
+        np.testing.assert_array_equal(img, expected, err_msg=f"{name}: two processes differ from one")
 
 
 def test_two_processes_render_glass_bit_for_bit(tmp_path):
