@@ -2,10 +2,12 @@
 machine: median render time after compilation (the gather included), for glass_sphere
 (its file: 256x192, 16 spp) and milk_sphere (128x128, 4 spp, 4 sss samples, 1 light sample).
 
-Rows: 1 process with 1 CPU device, 1 process with D devices (shard_map inside one
+Rows: 1 process with 1 CPU device, 1 process with P devices (shard_map inside one
 process, what `glassmilk render` does on one machine), P processes with 1 device each
 (JAX's distributed runtime on localhost, gloo collectives: what several hosts do, here
-sharing one machine's cores).
+sharing one machine's cores). Besides wall time, the CPU seconds of a render summed over
+the processes: on a loaded machine wall time measures the scheduler's share of the cores
+(two processes get two shares), CPU time measures the work.
 
     python benchmarks/distributed.py [--processes P] [--repeat K]
 """
@@ -68,11 +70,14 @@ def main(argv=None) -> int:
         print(f"  {label}: done in {r['wall_s']:.1f} s wall", flush=True)
     base = rows[0][1]
     print()
-    print("| configuration | " + " | ".join(f"{n} (s) | speed-up" for n in SCENES) + " |")
-    print("|---|" + "---|---|" * len(SCENES))
+    print("| configuration | " + " | ".join(f"{n}: wall (s) | speed-up | CPU (s) | CPU / 1 device" for n in SCENES) + " |")
+    print("|---|" + "---|---|---|---|" * len(SCENES))
     for label, r in rows:
-        cells = [f"{r[f'{n}_median_s']:.3f} | {base[f'{n}_median_s'] / r[f'{n}_median_s']:.2f}x" for n in SCENES]
+        cells = [f"{r[f'{n}_median_s']:.3f} | {base[f'{n}_median_s'] / r[f'{n}_median_s']:.2f}x | "
+                 f"{r[f'{n}_cpu_s']:.3f} | {r[f'{n}_cpu_s'] / base[f'{n}_cpu_s']:.2f}" for n in SCENES]
         print(f"| {label} | " + " | ".join(cells) + " |")
+    print("\nCPU: CPU seconds of one render summed over the processes (every thread); a ratio near 1 "
+          "means the split costs no extra work, so on idle cores the wall time falls as 1 / devices")
     # the same blocks of pixels per device: bit for bit; one device: up to float rounding
     same = all(np.array_equal(images[n][1], images[n][2]) for n in SCENES)
     print(f"\n{P} processes x 1 device == 1 process x {P} devices, bit for bit: {same}")

@@ -59,13 +59,22 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         images[name] = render.distributed.gather(render.render(scene, devices=None))
         times[f"{name}_first_s"] = time.perf_counter() - t0
-        runs = []
+        runs, cpu = [], []
         for _ in range(repeat):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             render.distributed.gather(render.render(scene, devices=None))
             runs.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)  # every thread of this process
         if runs:
             times[f"{name}_median_s"] = float(np.median(runs))
+            # CPU seconds per render summed over the processes: what the work costs, which
+            # the machine's load does not change (wall time under load is a share of it)
+            mine = np.asarray([np.median(cpu)])
+            if n > 1:
+                from jax.experimental import multihost_utils
+
+                mine = multihost_utils.process_allgather(mine)
+            times[f"{name}_cpu_s"] = float(np.sum(mine))
     if render.distributed.is_main():
         np.savez(out, **images, **{k: np.float64(v) for k, v in times.items()},
                  devices=np.int64(len(jax.devices())), processes=np.int64(jax.process_count()))
