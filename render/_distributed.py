@@ -33,6 +33,46 @@ def _check_address(coordinator: str) -> None:
             f"node001:12345), got {coordinator!r}")
 
 
+def _split(coordinator: str) -> tuple[str, int]:
+    host, _, port = coordinator.rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def _check_coordinator(coordinator: str, process_id: int, timeout_s: float) -> None:
+    """Refuse, with a message, what would otherwise end the process inside XLA (which
+    aborts when the coordinator cannot be reached): process 0 needs the port free, the
+    others need process 0 listening there within `timeout_s`."""
+    import socket
+    import time
+
+    host, port = _split(coordinator)
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as e:
+        raise DistributedError(f"coordinator {coordinator}: cannot resolve host {host!r} ({e.strerror})") from None
+    if process_id == 0:
+        with socket.socket(socket.AF_INET6 if infos[0][0] == socket.AF_INET6 else socket.AF_INET) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                sock.bind(("", port))
+            except OSError as e:
+                raise DistributedError(
+                    f"coordinator {coordinator}: process 0 cannot listen on port {port} ({e.strerror}); "
+                    f"choose a free port") from None
+        return
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=min(5.0, max(0.1, timeout_s))):
+                return
+        except OSError as e:
+            if time.monotonic() >= deadline:
+                raise DistributedError(
+                    f"coordinator {coordinator}: nothing listens there after {timeout_s:g} s ({e.strerror or e}); "
+                    f"start process 0 with the same coordinator address, and check host and port") from None
+            time.sleep(0.2)
+
+
 def initialize(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
                *, cpu_devices: int | None = None, timeout_s: int = 300) -> tuple[int, int]:
     """Join JAX's distributed runtime; returns ``(process_index, process_count)``.
@@ -49,7 +89,9 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     may use; JAX's default is one). GPUs: every local GPU, or under SLURM one per task.
 
     Raises `DistributedError` for a malformed address, inconsistent counts, JAX already
-    started in this process, or a coordinator that cannot be reached in ``timeout_s``.
+    started in this process, a port process 0 cannot listen on, or (other processes) no
+    coordinator listening within ``timeout_s``. A process that never joins is JAX's to
+    report: the others end after ``timeout_s`` with the runtime's own fatal error.
     """
     if coordinator is None and num_processes is not None:
         coordinator = os.environ.get("JAX_COORDINATOR_ADDRESS") or None
@@ -76,6 +118,8 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
         raise DistributedError(
             f"give coordinator, num_processes and process_id together (or none of them, to read "
             f"the cluster's environment); missing: {', '.join(missing)}")
+    if coordinator is not None and process_id is not None:
+        _check_coordinator(coordinator, process_id, timeout_s)
     import jax
     from jax._src import xla_bridge
 

@@ -101,6 +101,18 @@ def test_initialize_refuses_bad_arguments(kwargs, match):
         render.distributed.initialize(**kwargs)
 
 
+def test_initialize_refuses_a_coordinator_it_cannot_use():
+    """What XLA would end the process for (it aborts when the coordinator is not there)."""
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        with pytest.raises(render.distributed.DistributedError, match=f"cannot listen on port {port}"):
+            render.distributed.initialize(f"127.0.0.1:{port}", 2, 0)
+    with pytest.raises(render.distributed.DistributedError, match=r"nothing listens there after 0\.5 s"):
+        render.distributed.initialize(f"127.0.0.1:{port}", 2, 1, timeout_s=0.5)
+
+
 def test_initialize_after_jax_started_says_so():
     jax.devices()
     with pytest.raises(render.distributed.DistributedError, match="already started"):
