@@ -45,3 +45,15 @@ from ._single import (
     scatter_distance_pdf as scatter_distance_pdf,
     single_scattering as single_scattering,
 )
+from ._fresnel import fresnel_moment as fresnel_moment
+from ._pbd import (
+    PBDTable as PBDTable,
+    beam_diffusion_ms as beam_diffusion_ms,
+    beam_diffusion_ss as beam_diffusion_ss,
+    pbd_max_radius as pbd_max_radius,
+    pbd_profile as pbd_profile,
+    pbd_radius_pdf as pbd_radius_pdf,
+    pbd_sample_radius as pbd_sample_radius,
+    pbd_table as pbd_table,
+    pbd_tables as pbd_tables,
+)

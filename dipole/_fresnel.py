@@ -219,6 +219,43 @@ def diffuse_fresnel_reflectance_fit(
     return jnp.where(eta >= 1, j01, deon)
 
 
+def fresnel_moment(eta: Float[ArrayLike, "*batch"], k: int) -> Float[Array, "*batch"]:
+    """Exact k-th Fresnel moment of light hitting the boundary from inside,
+
+        FM_k(eta) = int_0^1 F_r,inside(mu) mu^k dmu,
+
+    the quantities pbrt-v3 fits with polynomials (``FresnelMoment1``, ``FresnelMoment2``;
+    dipole.md sec. 2.3): FM_1(eta) = F_dr(eta) / 2, and FM_1(1/eta) is half the diffuse
+    reflectance of light arriving from outside. For eta > 1 the inside light is totally
+    reflected below mu_c = sqrt(1 - 1/eta^2): that part is integrated in closed form,
+    mu_c^(k+1) / (k+1), and the rest by 64-point Gauss-Legendre in t with
+    mu = mu_c + (1 - mu_c) t^2 (the nodes cluster at the critical angle, where F_r has a
+    square-root kink). Differentiable in eta.
+
+    **Arguments:**
+
+    - `eta`: n_inside / n_outside (dimensionless, > 0).
+    - `k`: the moment (a Python int >= 0).
+
+    **Returns:** FM_k (dimensionless).
+    """
+    (eta,) = as_float(eta)
+    e = eta[..., None]
+    mu_c = jnp.where(e > 1, jnp.sqrt(jnp.where(e > 1, 1 - 1 / (e * e), 0.0)), 0.0)
+    t = jnp.asarray(_GL_T, eta.dtype)
+    w = jnp.asarray(_GL_W, eta.dtype)
+    mu = mu_c + (1 - mu_c) * t * t
+    f = fresnel_reflectance(-mu, e)
+    rest = jnp.sum(w * 2 * (1 - mu_c) * t * f * mu**k, axis=-1)
+    return mu_c[..., 0] ** (k + 1) / (k + 1) + rest
+
+
+_gl_x, _gl_w = np.polynomial.legendre.leggauss(_GL_POINTS)
+_GL_T = 0.5 * (_gl_x + 1)
+_GL_W = 0.5 * _gl_w
+del _gl_x, _gl_w
+
+
 def diffuse_fresnel(eta: Float[ArrayLike, "*batch"], *, fdr: str = "exact") -> Float[Array, "*batch"]:
     """F_dr by the chosen method: ``fdr="exact"`` (quadrature, default) or ``"fit"``.
 
