@@ -47,11 +47,18 @@ from ._single import (
 )
 from ._fresnel import fresnel_moment as fresnel_moment
 from ._pbd import (
+    PBDRows as PBDRows,
+    PBDSampler as PBDSampler,
     PBDTable as PBDTable,
     beam_diffusion_ms as beam_diffusion_ms,
     beam_diffusion_ss as beam_diffusion_ss,
     pbd_max_radius as pbd_max_radius,
     pbd_profile as pbd_profile,
+    pbd_profile_rows as pbd_profile_rows,
+    pbd_rows as pbd_rows,
+    pbd_sampler as pbd_sampler,
+    pbd_sample_radius_rows as pbd_sample_radius_rows,
+    pbd_radius_pdf_rows as pbd_radius_pdf_rows,
     pbd_radius_pdf as pbd_radius_pdf,
     pbd_sample_radius as pbd_sample_radius,
     pbd_table as pbd_table,

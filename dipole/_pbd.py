@@ -185,6 +185,21 @@ def pbd_table(eta: Float[ArrayLike, ""], g: Float[ArrayLike, ""]) -> PBDTable:
     return PBDTable(ms=ms, ss=ss, c=1 - 2 * fresnel_moment(1 / eta, 1))
 
 
+_LOG_RATIO = math.log(1.2)
+
+
+def _radius_interval(x: Array) -> Array:
+    """Index j of the radius-grid interval [r_j, r_j+1) holding x >= 0 (clamped to the
+    grid), from the grid's geometric law instead of a search."""
+    xs = jnp.asarray(RADIUS_GRID, x.dtype)
+    pos = x > RADIUS_GRID[1]
+    j = jnp.where(pos, jnp.floor(jnp.log(jnp.where(pos, x, 1.0) / RADIUS_GRID[1]) / _LOG_RATIO).astype(jnp.int32) + 1, 0)
+    j = jnp.clip(j, 0, N_RADIUS - 2)
+    j = jnp.where((j < N_RADIUS - 2) & (xs[jnp.minimum(j + 1, N_RADIUS - 1)] <= x), j + 1, j)  # rounding of the log
+    j = jnp.where((j > 0) & (xs[j] > x), j - 1, j)
+    return j
+
+
 def _catmull_rom_weights(nodes: np.ndarray, x: Array) -> tuple[Array, Array, Array]:
     """pbrt-v3 ``CatmullRomWeights`` on non-uniform `nodes`: (offset, weights (4,), inside).
 
@@ -194,7 +209,10 @@ def _catmull_rom_weights(nodes: np.ndarray, x: Array) -> tuple[Array, Array, Arr
     n = nodes.shape[0]
     xs = jnp.asarray(nodes, x.dtype)
     inside = (x >= xs[0]) & (x <= xs[-1])
-    i = jnp.clip(jnp.searchsorted(xs, x, side="right") - 1, 0, n - 2)
+    if nodes is RADIUS_GRID:
+        i = _radius_interval(x)
+    else:
+        i = jnp.clip(jnp.searchsorted(xs, x, side="right", method="compare_all") - 1, 0, n - 2)
     x0, x1 = xs[i], xs[i + 1]
     t = jnp.clip((x - x0) / (x1 - x0), 0, 1)
     t2, t3 = t * t, t * t * t
@@ -231,14 +249,6 @@ def _row(t: Array, rho: Array) -> Array:
     return jnp.sum(jnp.where(ok, w, 0.0)[:, None] * t[idx], axis=0)
 
 
-def _interp2(t: Array, rho: Array, r_opt: Array) -> Array:
-    """Tensor Catmull-Rom value of a table at (rho, r_opt); 0 outside the radius range."""
-    row = _row(t, rho)
-    off, w, inside = _catmull_rom_weights(RADIUS_GRID, r_opt)
-    idx, ok = _gather4(row, off, N_RADIUS)
-    return jnp.where(inside, jnp.sum(jnp.where(ok, w, 0.0) * row[idx]), 0.0)
-
-
 def _albedo_and_extinction(sigma_a, sigma_s):
     sigma_t = sigma_a + sigma_s
     ok = sigma_t > 0
@@ -246,12 +256,54 @@ def _albedo_and_extinction(sigma_a, sigma_s):
     return rho, sigma_t
 
 
-def _profile_one(table2: Array, r, sigma_a, sigma_s, c):
+class PBDRows(NamedTuple):
+    """One medium's tables interpolated at its albedo, per channel (leading axis 3): what
+    evaluating the profile needs at any radius. Build with `pbd_rows` once per shading
+    point, then evaluate many radii with `pbd_profile_rows`."""
+
+    ms: Array  # (3, N_RADIUS) multiple-scattering radial density at the table's radii
+    ss: Array  # (3, N_RADIUS) single-scattering radial density
+    sigma_t: Array  # (3,) [1/mm]
+    c: Array  # (3,) entry-lobe normalisation
+
+
+class PBDSampler(NamedTuple):
+    """The piecewise-linear radial density that radii are drawn from, per channel (leading
+    axis 3); `pbd_sampler` builds it, `pbd_sample_radius_rows` / `pbd_radius_pdf_rows` use it."""
+
+    q: Array  # (3, N_RADIUS) density per optical length at the table's radii
+    cdf: Array  # (3, N_RADIUS) normalised CDF at the radii
+    total: Array  # (3,) mass of q
+    r_max: Array  # (3,) truncation radius in optical units
+    sigma_t: Array  # (3,) [1/mm]
+
+
+def pbd_rows(sigma_a: Float[ArrayLike, "3"], sigma_s: Float[ArrayLike, "3"], tables: PBDTable) -> PBDRows:
+    """Interpolate the per-channel `tables` (`pbd_tables`) at each channel's albedo
+    sigma_s / sigma_t (Catmull-Rom, differentiable)."""
+    sigma_a, sigma_s = as_float(sigma_a, sigma_s)
     rho, sigma_t = _albedo_and_extinction(sigma_a, sigma_s)
-    r_opt = r * sigma_t
-    v = jnp.maximum(_interp2(table2, rho, r_opt), 0.0)
-    pos = r_opt > 0
-    return jnp.where(pos, v / (2 * math.pi * jnp.where(pos, r_opt, 1.0)), 0.0) * sigma_t * sigma_t / c
+    ms = jax.vmap(_row)(tables.ms, rho)
+    ss = jax.vmap(_row)(tables.ss, rho)
+    return PBDRows(ms, ss, sigma_t, tables.c)
+
+
+def _value(row, r_opt):
+    off, w, inside = _catmull_rom_weights(RADIUS_GRID, r_opt)
+    idx, ok = _gather4(row, off, N_RADIUS)
+    return jnp.where(inside, jnp.sum(jnp.where(ok, w, 0.0) * row[idx]), 0.0)
+
+
+def pbd_profile_rows(r: Float[ArrayLike, ""], rows: PBDRows) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
+    """(multiple, single) profiles R(r) [1/mm^2] per channel from `pbd_rows`."""
+
+    def one(ms, ss, sigma_t, c):
+        r_opt = r * sigma_t
+        pos = r_opt > 0
+        scale = jnp.where(pos, sigma_t * sigma_t / (2 * math.pi * jnp.where(pos, r_opt, 1.0) * c), 0.0)
+        return jnp.maximum(_value(ms, r_opt), 0.0) * scale, jnp.maximum(_value(ss, r_opt), 0.0) * scale
+
+    return jax.vmap(one)(rows.ms, rows.ss, rows.sigma_t, rows.c)
 
 
 def pbd_profile(
@@ -264,8 +316,7 @@ def pbd_profile(
     renderer's F_t(x_o)/pi * int R E_t dA (module docstring), with `tables` the per-channel
     tables (leaves with a leading axis 3: `pbd_tables`). sigma_a, sigma_s unreduced [1/mm]."""
     r, sigma_a, sigma_s = as_float(r, sigma_a, sigma_s)
-    f = jax.vmap(_profile_one, in_axes=(0, None, 0, 0, 0))
-    return f(tables.ms, r, sigma_a, sigma_s, tables.c), f(tables.ss, r, sigma_a, sigma_s, tables.c)
+    return pbd_profile_rows(r, pbd_rows(sigma_a, sigma_s, tables))
 
 
 def pbd_tables(eta: Float[ArrayLike, ""], g: Float[ArrayLike, "3"]) -> PBDTable:
@@ -274,53 +325,77 @@ def pbd_tables(eta: Float[ArrayLike, ""], g: Float[ArrayLike, "3"]) -> PBDTable:
     return jax.vmap(pbd_table, in_axes=(None, 0))(eta, jnp.broadcast_to(g, (3,)))
 
 
-def _radial(tables: PBDTable, rho: Array) -> tuple[Array, Array, Array]:
-    """Piecewise-linear radial density of one channel at albedo rho: values at the grid
-    radii (N_RADIUS,), segment masses (N_RADIUS-1,) and the normalised CDF at the nodes."""
-    q = jnp.maximum(_row(tables.ms + tables.ss, rho), 0.0)
-    r = jnp.asarray(RADIUS_GRID, q.dtype)
-    mass = 0.5 * (q[1:] + q[:-1]) * (r[1:] - r[:-1])
-    cdf = jnp.concatenate([jnp.zeros(1, q.dtype), jnp.cumsum(mass)])
-    total = cdf[-1]
-    ok = total > 0
-    return q, mass, jnp.where(ok, cdf / jnp.where(ok, total, 1.0), jnp.linspace(0, 1, N_RADIUS, dtype=q.dtype))
-
-
 def _quantile(q, cdf, xi):
     """r_opt at CDF value xi of the piecewise-linear density with node values q."""
     r = jnp.asarray(RADIUS_GRID, q.dtype)
-    j = jnp.clip(jnp.searchsorted(cdf, xi, side="right") - 1, 0, N_RADIUS - 2)
+    j = jnp.clip(jnp.searchsorted(cdf, xi, side="right", method="compare_all") - 1, 0, N_RADIUS - 2)
     dr = r[j + 1] - r[j]
     m = cdf[j + 1] - cdf[j]
     a = q[j]
-    b = (q[j + 1] - q[j]) / dr  # density a + b s on s in [0, dr], mass m of the total 1
+    b = (q[j + 1] - q[j]) / dr  # density a + b s on s in [0, dr]
     f = jnp.where(m > 0, (xi - cdf[j]) / jnp.where(m > 0, m, 1.0), 0.0)  # fraction of the segment's mass
     target = f * 0.5 * (a + q[j + 1]) * dr  # un-normalised mass to reach within the segment
-    disc = jnp.maximum(a * a + 2 * b * target, 0.0)
+    root = jnp.sqrt(jnp.maximum(a * a + 2 * b * target, 0.0))
     lin = jnp.abs(b) * dr < 1e-6 * jnp.maximum(a, 1e-30)
-    s_quad = 2 * target / jnp.where(a + jnp.sqrt(disc) > 0, a + jnp.sqrt(disc), 1.0)
+    s_quad = 2 * target / jnp.where(a + root > 0, a + root, 1.0)
     s_lin = jnp.where(a > 0, target / jnp.where(a > 0, a, 1.0), f * dr)
     s = jnp.where(lin, s_lin, s_quad)
     return r[j] + jnp.clip(s, 0, dr)
 
 
-def _channel_sampling(tables_c: PBDTable, sigma_a, sigma_s):
+def pbd_sampler(sigma_a: Float[ArrayLike, "3"], sigma_s: Float[ArrayLike, "3"], tables: PBDTable) -> PBDSampler:
+    """The radial densities radii are drawn from: per channel, q = T_ms + T_ss at the
+    channel's albedo (interpolated in albedo), piecewise linear in optical radius, and its
+    `RADIUS_CDF_MAX` quantile. Never differentiated by the renderer (sampling rule)."""
+    sigma_a, sigma_s = as_float(sigma_a, sigma_s)
     rho, sigma_t = _albedo_and_extinction(sigma_a, sigma_s)
-    q, _, cdf = _radial(tables_c, rho)
-    r_max = _quantile(q, cdf, jnp.asarray(RADIUS_CDF_MAX, q.dtype))
-    return q, cdf, sigma_t, r_max
+    grid = jnp.asarray(RADIUS_GRID, sigma_t.dtype)
+
+    def one(ms, ss, rho):
+        q = jnp.maximum(_row(ms + ss, rho), 0.0)
+        mass = 0.5 * (q[1:] + q[:-1]) * (grid[1:] - grid[:-1])
+        cdf = jnp.concatenate([jnp.zeros(1, q.dtype), jnp.cumsum(mass)])
+        total = cdf[-1]
+        ok = total > 0
+        cdf = jnp.where(ok, cdf / jnp.where(ok, total, 1.0), jnp.linspace(0, 1, N_RADIUS, dtype=q.dtype))
+        return q, cdf, total, _quantile(q, cdf, jnp.asarray(RADIUS_CDF_MAX, q.dtype))
+
+    q, cdf, total, r_max = jax.vmap(one)(tables.ms, tables.ss, rho)
+    return PBDSampler(q, cdf, total, r_max, sigma_t)
+
+
+def pbd_sample_radius_rows(xi: Float[ArrayLike, ""], smp: PBDSampler) -> Float[Array, "3"]:
+    """A radius [mm] per channel drawn with one uniform xi (the caller picks the channel)."""
+    return jax.vmap(lambda q, cdf, st: _quantile(q, cdf, xi * RADIUS_CDF_MAX) / st)(smp.q, smp.cdf, smp.sigma_t)
+
+
+def pbd_radius_pdf_rows(r: Float[ArrayLike, ""], smp: PBDSampler) -> Float[Array, "3"]:
+    """In-plane area density [1/mm^2] per channel of `pbd_sample_radius_rows` at radius r:
+    q(sigma_t r) sigma_t^2 / (RADIUS_CDF_MAX Q 2 pi sigma_t r) inside r_max, 0 beyond."""
+    grid = jnp.asarray(RADIUS_GRID, smp.q.dtype)
+
+    def one(q, total, r_max, sigma_t):
+        r_opt = r * sigma_t
+        j = _radius_interval(r_opt)
+        s = (r_opt - grid[j]) / (grid[j + 1] - grid[j])
+        dens = q[j] + (q[j + 1] - q[j]) * jnp.clip(s, 0, 1)  # radial density per optical length
+        # dens / r_opt; in the first segment the density is q_1 r_opt / r_1 (q_0 = 0), so
+        # the ratio is q_1 / r_1 there, also at r = 0 (where probe rays along the normal
+        # find points; in float32 their projected radius often rounds to 0)
+        pos = r_opt > 0
+        ratio = jnp.where(j == 0, q[1] / grid[1], dens / jnp.where(pos, r_opt, 1.0))
+        ok = (total > 0) & (r_opt <= r_max)
+        area = ratio * sigma_t * sigma_t / (RADIUS_CDF_MAX * jnp.where(ok, total, 1.0) * 2 * math.pi)
+        return jnp.where(ok, area, 0.0)
+
+    return jax.vmap(one)(smp.q, smp.total, smp.r_max, smp.sigma_t)
 
 
 def pbd_max_radius(sigma_a: Float[ArrayLike, "3"], sigma_s: Float[ArrayLike, "3"], tables: PBDTable) -> Float[Array, "3"]:
     """Truncation radius r_max [mm] per channel: the `RADIUS_CDF_MAX` quantile of the
     sampled radial density."""
-    sigma_a, sigma_s = as_float(sigma_a, sigma_s)
-
-    def one(t, sa, ss):
-        _, _, sigma_t, r_max = _channel_sampling(t, sa, ss)
-        return r_max / sigma_t
-
-    return jax.vmap(one)(tables, sigma_a, sigma_s)
+    smp = pbd_sampler(sigma_a, sigma_s, tables)
+    return smp.r_max / smp.sigma_t
 
 
 def pbd_sample_radius(
@@ -328,34 +403,13 @@ def pbd_sample_radius(
 ) -> Float[Array, "3"]:
     """A radius [mm] per channel drawn with one uniform xi from the channel's truncated
     piecewise-linear radial density (the caller picks the channel)."""
-    xi, sigma_a, sigma_s = as_float(xi, sigma_a, sigma_s)
-
-    def one(t, sa, ss):
-        q, cdf, sigma_t, _ = _channel_sampling(t, sa, ss)
-        return _quantile(q, cdf, xi * RADIUS_CDF_MAX) / sigma_t
-
-    return jax.vmap(one)(tables, sigma_a, sigma_s)
+    (xi,) = as_float(xi)
+    return pbd_sample_radius_rows(xi, pbd_sampler(sigma_a, sigma_s, tables))
 
 
 def pbd_radius_pdf(
     r: Float[ArrayLike, ""], sigma_a: Float[ArrayLike, "3"], sigma_s: Float[ArrayLike, "3"], tables: PBDTable
 ) -> Float[Array, "3"]:
-    """In-plane area density [1/mm^2] per channel of `pbd_sample_radius` at radius r:
-    q(sigma_t r) sigma_t / (RADIUS_CDF_MAX * Q * 2 pi r) inside r_max, 0 beyond."""
-    r, sigma_a, sigma_s = as_float(r, sigma_a, sigma_s)
-
-    def one(t, sa, ss):
-        rho, sigma_t = _albedo_and_extinction(sa, ss)
-        q, mass, _ = _radial(t, rho)
-        total = jnp.sum(mass)
-        grid = jnp.asarray(RADIUS_GRID, q.dtype)
-        r_opt = r * sigma_t
-        j = jnp.clip(jnp.searchsorted(grid, r_opt, side="right") - 1, 0, N_RADIUS - 2)
-        s = (r_opt - grid[j]) / (grid[j + 1] - grid[j])
-        dens = q[j] + (q[j + 1] - q[j]) * jnp.clip(s, 0, 1)  # radial density per optical length
-        _, cdf, _, r_max = _channel_sampling(t, sa, ss)
-        ok = (total > 0) & (r_opt > 0) & (r_opt <= r_max)
-        area = dens * sigma_t * sigma_t / (RADIUS_CDF_MAX * jnp.where(ok, total, 1.0) * 2 * math.pi * jnp.where(ok, r_opt, 1.0))
-        return jnp.where(ok, area, 0.0)
-
-    return jax.vmap(one)(tables, sigma_a, sigma_s)
+    """In-plane area density [1/mm^2] per channel of `pbd_sample_radius` at radius r."""
+    (r,) = as_float(r)
+    return pbd_radius_pdf_rows(r, pbd_sampler(sigma_a, sigma_s, tables))

@@ -32,6 +32,8 @@ Those coefficients are the material's current ones, or a frozen copy
 
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -97,17 +99,44 @@ def irradiance_in(scene: Scene, table, x, n, slot, ior, u):
     return jnp.sum(jnp.where(lit, ls.li * (cos * ft)[:, None] * T, 0.0), axis=0)
 
 
-def _probe(scene: Scene, x_o, n_o, slot, u, coeffs_sg, mm):
-    """One probe-ray sample: (x_i, n_i, pdf of x_i per mm^2, valid)."""
+class RadiusSampler(NamedTuple):
+    """How a model draws probe radii for one shading point (per channel, mm): `sample`
+    (u0, u1) -> r (3,), `r_max` (3,), `pdf` r -> in-plane area density (3,) [1/mm^2]."""
+
+    sample: Callable
+    r_max: jnp.ndarray
+    pdf: Callable
+
+
+def dipole_sampler(coeffs_sg) -> RadiusSampler:
     sa, ss, g, eta = coeffs_sg
+    return RadiusSampler(lambda u0, u1: dipole.sample_radius(u0, u1, sa, ss, g, eta),
+                         dipole.max_radius(sa, ss, g, eta), lambda r: dipole.radius_pdf(r, sa, ss, g, eta))
+
+
+def pbd_sampler(coeffs_sg, table) -> RadiusSampler:
+    sa, ss, _, _ = coeffs_sg
+    smp = dipole.pbd_sampler(sa, ss, table)  # once per shading point
+    return RadiusSampler(lambda u0, u1: dipole.pbd_sample_radius_rows(u0, smp), smp.r_max / smp.sigma_t,
+                         lambda r: dipole.pbd_radius_pdf_rows(r, smp))
+
+
+def _pick_sampler(c, a: RadiusSampler, b: RadiusSampler) -> RadiusSampler:
+    """`a` where c else `b` (both evaluated: a scene that mixes models)."""
+    return RadiusSampler(lambda u0, u1: jnp.where(c, a.sample(u0, u1), b.sample(u0, u1)),
+                         jnp.where(c, a.r_max, b.r_max), lambda r: jnp.where(c, a.pdf(r), b.pdf(r)))
+
+
+def _probe(scene: Scene, x_o, n_o, slot, u, sampler: RadiusSampler, mm):
+    """One probe-ray sample: (x_i, n_i, pdf of x_i per mm^2, valid)."""
     s_ax, t_ax = onb(n_o)
     a = u[0]
     vz = jnp.where(a < 0.5, n_o, jnp.where(a < 0.75, s_ax, t_ax))
     vx = jnp.where(a < 0.5, s_ax, jnp.where(a < 0.75, t_ax, n_o))
     vy = jnp.where(a < 0.5, t_ax, jnp.where(a < 0.75, n_o, s_ax))
     ch = jnp.clip(jnp.floor(u[1] * 3).astype(jnp.int32), 0, 2)
-    r = dipole.sample_radius(u[2], u[3], sa, ss, g, eta)[ch]  # mm
-    r_max = dipole.max_radius(sa, ss, g, eta)[ch]
+    r = sampler.sample(u[2], u[3])[ch]  # mm
+    r_max = sampler.r_max[ch]
     h = jnp.sqrt(jnp.maximum(r_max * r_max - r * r, 0)) / mm  # scene units
     phi = 2 * jnp.pi * u[4]
     start = x_o + (r / mm) * (jnp.cos(phi) * vx + jnp.sin(phi) * vy) - h * vz
@@ -127,7 +156,7 @@ def _probe(scene: Scene, x_o, n_o, slot, u, coeffs_sg, mm):
     for axis, pa in zip((n_o, s_ax, t_ax), _AXIS_P):
         along = dot(d, axis)
         r_a = jnp.sqrt(jnp.maximum(dot(d, d) - along * along, 0))
-        pc = dipole.radius_pdf(r_a, sa, ss, g, eta)
+        pc = sampler.pdf(r_a)
         pdf = pdf + pa * jnp.mean(pc) * jnp.abs(dot(n_i, axis))
     valid = (n_found > 0) & (r < r_max) & (pdf > 0)
     pdf = jnp.where(valid, pdf / jnp.where(n_found > 0, n_found, 1.0), 1.0)
@@ -135,8 +164,10 @@ def _probe(scene: Scene, x_o, n_o, slot, u, coeffs_sg, mm):
 
 
 def diffusion(scene: Scene, table, ev, seed, pid):
-    """F_t(x_o) / pi * integral R_d E_t dA, estimated with `sss_samples` probe points;
-    also the mean transmitted irradiance E_t at the probe points (3,)."""
+    """F_t(x_o) / pi * integral R E_t dA, estimated with `sss_samples` probe points, with
+    R the material's profile: J01's R_d, or for PBD its multiple-scattering part. Returns
+    (that, the same integral of PBD's single-scattering profile (0 for the dipole), the
+    mean transmitted irradiance E_t at the probe points), each (3,)."""
     dt = scene.dtype
     N = scene.settings.sss_samples
     K = n_random_lights(scene)
@@ -146,19 +177,35 @@ def diffusion(scene: Scene, table, ev, seed, pid):
     cos_o = jnp.clip(dot(ev.wo, ev.n), 0, 1)
     ft_o = dipole.fresnel_transmittance(cos_o, eta)
     coeffs_sg = _sampling_coeffs(scene, mi, n_out)
+    models = {m.model for m in scene.structure.materials if m.mtype == "translucent"}
+    sampler = dipole_sampler(coeffs_sg) if "dipole" in models else None
+    if "pbd" in models:
+        from ._pbd import pbd_flags, tables_for
+
+        tab_value, tab_sampling = tables_for(scene, mi, n_out)
+        rows = dipole.pbd_rows(sa, ss, tab_value)  # once per shading point
+        is_pbd = pbd_flags(scene)[mi]
+        sp = pbd_sampler(coeffs_sg, tab_sampling)
+        sampler = sp if sampler is None else _pick_sampler(is_pbd, sp, sampler)
     dims = DIM_BSSRDF + jnp.arange(N * (6 + 2 * K))
     u = uniform(seed, pid, dims, dt).reshape(N, 6 + 2 * K)
 
     def one(uj):
-        x_i, n_i, pdf, valid = _probe(scene, ev.p, ev.n, ev.slot, uj[:6], coeffs_sg, mm)
+        x_i, n_i, pdf, valid = _probe(scene, ev.p, ev.n, ev.slot, uj[:6], sampler, mm)
         r = jnp.sqrt(dot(x_i - ev.p, x_i - ev.p)) * mm
-        rd = dipole.profile(r, sa, ss, g, eta)  # 1/mm^2
+        z = jnp.zeros(3, dt)
+        rd, rs = (dipole.profile(r, sa, ss, g, eta), z) if "dipole" in models else (z, z)  # 1/mm^2
+        if "pbd" in models:
+            ms_p, ss_p = dipole.pbd_profile_rows(r, rows)
+            rd, rs = jnp.where(is_pbd, ms_p, rd), jnp.where(is_pbd, ss_p, rs)
         E = irradiance_in(scene, table, x_i, n_i, ev.slot, ior, uj[6:].reshape(K, 2))
-        return jnp.where(valid, rd * E / pdf, 0.0), jnp.where(valid, E, 0.0), valid
+        w = jnp.where(valid, E / pdf, 0.0)
+        return rd * w, rs * w, jnp.where(valid, E, 0.0), valid
 
-    est, E, valid = jax.vmap(one)(u)
+    est, est_s, E, valid = jax.vmap(one)(u)
     n_valid = jnp.maximum(jnp.sum(valid), 1)
-    return ft_o / jnp.pi * jnp.mean(est, axis=0), jnp.sum(E, axis=0) / n_valid
+    scale = ft_o / jnp.pi
+    return scale * jnp.mean(est, axis=0), scale * jnp.mean(est_s, axis=0), jnp.sum(E, axis=0) / n_valid
 
 
 def single(scene: Scene, table, ev, seed, pid):
@@ -232,8 +279,12 @@ def shade_translucent(scene: Scene, table, ev, seed, pid):
     """(diffusion, single scattering, mean irradiance at the probe points), each (3,):
     the radiance leaving a translucent surface towards the camera without the specular
     reflection (which the path follows itself)."""
-    dd, E = diffusion(scene, table, ev, seed, pid)
-    ss = jnp.zeros_like(dd)
-    if any(m.single_scattering for m in scene.structure.materials if m.mtype == "translucent"):
-        ss = single(scene, table, ev, seed, pid)
+    dd, ss, E = diffusion(scene, table, ev, seed, pid)  # ss: PBD's tabulated single scattering
+    mats = [m for m in scene.structure.materials if m.mtype == "translucent"]
+    mi = _material(scene, ev.slot)[0]
+    if any(m.model == "pbd" for m in mats):
+        ss = jnp.where(jnp.asarray([m.single_scattering for m in mats])[mi], ss, 0.0)
+    if any(m.single_scattering and m.model == "dipole" for m in mats):
+        j01 = single(scene, table, ev, seed, pid)
+        ss = jnp.where(jnp.asarray([m.model == "dipole" for m in mats])[mi], j01, ss)
     return dd, ss, E

@@ -429,7 +429,7 @@ def ray_queries_per_event(scene: Scene) -> int:
     if scene.structure.has("translucent"):
         N = s.sss_samples
         per_event += N * (1 + K)
-        if any(m.single_scattering for m in scene.structure.materials if m.mtype == "translucent"):
+        if any(m.single_scattering and m.model == "dipole" for m in scene.structure.materials if m.mtype == "translucent"):
             per_event += 1 + 2 * (s.single_samples or N) * K
     return per_event
 
@@ -483,6 +483,9 @@ TRACES = 0  # how many times `_render` was traced (tests assert no recompilation
 def _render(scene: Scene, key, progress: bool, aovs: bool, n_devices: int):
     global TRACES
     TRACES += 1
+    from ._pbd import attach_tables
+
+    scene = attach_tables(scene)  # tabulated profiles, once per render (none without PBD)
     seed = seed_from_key(key)
     W, H = scene.camera.width, scene.camera.height
     ppc, nchunks = chunk_layout(scene, n_devices)

@@ -20,6 +20,7 @@ import dipole
 
 from ._scene import (
     BRANCHING,
+    TRANSLUCENT_MODELS,
     SAMPLERS,
     Camera,
     Cylinders,
@@ -218,7 +219,7 @@ MATERIAL_KEYS = {
     "diffuse": ("albedo", "checker"),
     "mirror": ("reflectance",),
     "dielectric": ("ior", "absorption"),
-    "translucent": ("ior", "preset", "sigma_a", "sigma_s", "g", "mm_per_unit", "single_scattering"),
+    "translucent": ("ior", "preset", "sigma_a", "sigma_s", "g", "mm_per_unit", "single_scattering", "model"),
 }
 SHAPE_KEYS = {
     "sphere": ("center", "radius"),
@@ -357,6 +358,14 @@ def _translucent(name, table, source, where):
     if not np.any(sigma_a + sigma_s > 0):
         _fail(source, where, "sigma_a + sigma_s must be > 0 in some channel (the medium is empty)")
     return dict(sigma_a=sigma_a, sigma_s=sigma_s, g=g, ior=ior, mm_per_unit=mm), ss, table.get("preset")
+
+
+def _model(name, table, source) -> str:
+    model = table.get("model", "dipole")
+    if not isinstance(model, str) or model not in TRANSLUCENT_MODELS:
+        _fail(source, f"materials.{name}", f"model must be one of {', '.join(map(repr, TRANSLUCENT_MODELS))}, "
+              f"got {_show(model)}{_suggest(model, TRANSLUCENT_MODELS)}")
+    return model
 
 
 def _material(name, table, source):
@@ -515,7 +524,8 @@ def _scene_from_dict(data, source, dtype, overrides) -> Scene:
     infos = []
     for name, table in mats_in.items():
         mtype, params, has_checker, ss, preset = _material(name, table, source)
-        infos.append(MaterialInfo(name, mtype, len(mat_rows[mtype]), has_checker, ss, preset))
+        model = _model(name, table, source) if mtype == "translucent" else "dipole"
+        infos.append(MaterialInfo(name, mtype, len(mat_rows[mtype]), has_checker, ss, preset, model))
         mat_rows[mtype].append((f"materials.{name}", params))
     by_name = {m.name: m for m in infos}
 

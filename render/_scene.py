@@ -24,6 +24,9 @@ SHAPE_KINDS = ("sphere", "plane", "cylinder")
 MATERIAL_TYPES = ("diffuse", "mirror", "dielectric", "translucent")
 SAMPLERS = ("independent", "stratified", "cmj")
 BRANCHING = ("random", "tree")
+TRANSLUCENT_MODELS = ("dipole", "pbd")
+"""Models of a translucent material: the J01 dipole (+ J01 single scattering) and photon
+beam diffusion (tabulated multiple + single scattering, `dipole.pbd_profile`)."""
 
 
 class Camera(eqx.Module):
@@ -128,6 +131,8 @@ class MaterialInfo:
     has_checker: bool = False
     single_scattering: bool = True
     preset: str | None = None
+    # model of a translucent material's subsurface transport (TRANSLUCENT_MODELS)
+    model: str = "dipole"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -202,6 +207,9 @@ class Scene(eqx.Module):
     # the translucent table that BSSRDF sampling uses instead of `translucent` (None:
     # sample from the current coefficients); see `with_frozen_sampling`
     frozen_sampling: Translucent | None = None
+    # per-render tables of tabulated profiles (render._pbd.attach_tables fills it inside
+    # the compiled render, before the chunk loop; None outside it)
+    sss_tables: object = None
 
     # -- convenience for scripts -------------------------------------------------------
     def with_settings(self, **changes) -> "Scene":
