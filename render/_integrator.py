@@ -17,6 +17,9 @@ Transport (one camera path per sample, ``branching="random"``):
 * At most `max_depth` specular scattering events (reflections and refractions) happen
   on a path; passing through a non-interface surface does not count.
 
+With ``transport="path"`` diffuse surfaces sample their BSDF and the path goes on
+(`_path`); ``"whitted"`` (the default) is what is described here.
+
 With ``branching="tree"`` every dielectric interface follows both branches weighted by
 F_r and F_t (the classic ray tree, 2^depth rays): specular light without noise.
 
@@ -320,6 +323,10 @@ def radiance_components(scene: Scene, table, o, d, inside0, seed, pid) -> dict:
     path = Path(jnp.broadcast_to(o, (R, 3)), d, jnp.ones((R, 3), dt), jnp.broadcast_to(inside0, (R, *inside0.shape)),
                 jnp.full((R,), -1, jnp.int32), jnp.zeros((R,), bool), jnp.zeros((R,), jnp.int32),
                 jnp.ones((R,), bool), jnp.zeros((R, 3), dt))
+    if scene.settings.transport == "path":
+        from ._path import path_components
+
+        return path_components(scene, table, path, seed, pid)
     if scene.settings.branching == "tree":
         L, evs = jax.vmap(lambda p: trace_tree(scene, table, p))(path)
         n = evs.kind.shape[1]
@@ -438,6 +445,10 @@ def ray_queries_per_ray(scene: Scene) -> int:
     """Ray-scene intersection queries the fixed-shape program runs per camera ray (one
     path of a camera sample; with branching="tree", per leaf of its ray tree): a
     `nearest_hit` per path step and one terminal event (`ray_queries_per_event`)."""
+    if scene.settings.transport == "path":
+        from ._path import ray_queries_per_ray as path_queries
+
+        return path_queries(scene)
     steps = 1 if scene.settings.branching == "tree" else n_steps(scene)  # a tree: ~one node per leaf
     return steps + ray_queries_per_event(scene)
 

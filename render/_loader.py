@@ -20,7 +20,9 @@ import dipole
 
 from ._scene import (
     BRANCHING,
+    MIS,
     SAMPLERS,
+    TRANSPORTS,
     Camera,
     Cylinders,
     Dielectric,
@@ -206,7 +208,7 @@ TOP_KEYS = ("camera", "render", "lights", "materials", "shapes")
 CAMERA_KEYS = ("eye", "look_at", "up", "fov", "width", "height")
 RENDER_KEYS = (
     "spp", "max_depth", "light_samples", "sss_samples", "single_samples", "seed",
-    "sampler", "branching", "chunk_size",
+    "sampler", "branching", "chunk_size", "transport", "mis",
 )
 LIGHT_KEYS = {
     "point": ("position", "intensity"),
@@ -245,11 +247,14 @@ def validate_settings(settings: RenderSettings, source: str = "") -> RenderSetti
                   f"got {_kind_of(chunk)} ({_show(chunk)})")
     _integer(settings.max_depth, source, where, "max_depth", minimum=0)
     _integer(settings.seed, source, where, "seed", minimum=0)
-    for key, valid in (("sampler", SAMPLERS), ("branching", BRANCHING)):
+    for key, valid in (("sampler", SAMPLERS), ("branching", BRANCHING), ("transport", TRANSPORTS), ("mis", MIS)):
         value = getattr(settings, key)
         if not isinstance(value, str) or value not in valid:
             hint = _suggest(value, valid) if isinstance(value, str) else ""
             _fail(source, where, f"{key} must be one of {', '.join(repr(v) for v in valid)}, got {_show(value)}{hint}")
+    if settings.transport == "path" and settings.branching != "random":
+        _fail(source, where, f'transport = "path" follows one branch per path: it needs branching = "random", '
+              f"got branching = {_show(settings.branching)}")
     return settings
 
 
@@ -485,7 +490,7 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None,
     """Build a validated `Scene` from a dictionary with the layout of a scene file.
 
     `overrides` replace keys of the [render] table (spp, max_depth, light_samples,
-    sss_samples, seed, sampler, branching, chunk_size); None is ignored (chunk_size="auto"
+    sss_samples, seed, sampler, branching, chunk_size, transport, mis); None is ignored (chunk_size="auto"
     asks for the automatic chunk size).
     `dtype` is the floating type of every leaf (default: float64 when jax x64 is enabled,
     else float32). Raises `SceneError` for anything that does not follow docs/scenes.md.

@@ -24,6 +24,8 @@ SHAPE_KINDS = ("sphere", "plane", "cylinder")
 MATERIAL_TYPES = ("diffuse", "mirror", "dielectric", "translucent")
 SAMPLERS = ("independent", "stratified", "cmj")
 BRANCHING = ("random", "tree")
+TRANSPORTS = ("whitted", "path")
+MIS = ("power", "balance", "nee", "bsdf")
 
 
 class Camera(eqx.Module):
@@ -147,6 +149,13 @@ class RenderSettings:
     # queries per camera ray by render._integrator.auto_chunk_size (on the CPU: 128 for
     # glass_sphere, 16 for the milk scenes)
     chunk_size: int | None = None
+    # "whitted": a diffuse surface ends the path with next-event estimation; "path": it
+    # also samples its BSDF and the path goes on (render._path)
+    transport: Literal["whitted", "path"] = "whitted"
+    # with transport "path": how light sampling and BSDF sampling are combined at diffuse
+    # surfaces for sphere lights and the environment ("power" or "balance" heuristic;
+    # "nee" or "bsdf": one strategy alone)
+    mis: Literal["power", "balance", "nee", "bsdf"] = "power"
 
     def replace(self, **changes) -> "RenderSettings":
         return dataclasses.replace(self, **changes)

@@ -1,0 +1,341 @@
+"""Path-traced diffuse surfaces: ``[render] transport = "path"``.
+
+The camera path is traced as with Whitted transport (`_integrator.interact`: the same
+Fresnel choices at dielectrics, mirrors, pass-through surfaces, Beer-Lambert), except
+at a diffuse surface, which no longer ends it:
+
+* next-event estimation to every light, as in Whitted transport, with shadow rays that
+  pass through index-matched surfaces (below); and
+* a cosine-weighted sample of the Lambertian BSDF continues the path with weight
+  albedo (f cos / pdf). Light refracted or reflected by glass and mirrors thus reaches
+  diffuse surfaces (caustics), along the paths that BSDF sampling finds.
+
+Sphere lights and the environment are found by both strategies; their contributions are
+combined by multiple importance sampling (Veach 1997, multi-sample MIS with the counts:
+``light_samples`` light samples against one BSDF sample), with the power heuristic
+(``mis = "power"``, default) or the balance heuristic (``"balance"``). A BSDF-sampled
+path gets the MIS weight only where light sampling could have made the same path: it
+meets the light (or escapes to the environment) straight from the diffuse vertex, at
+most through index-matched and pass-through surfaces; after a reflection or refraction
+its weight is 1 (a shadow ray cannot refract). ``mis = "nee"`` keeps light sampling
+alone (BSDF-sampled paths that meet a light straight from a diffuse vertex add
+nothing), ``"bsdf"`` BSDF sampling alone for sphere lights and the environment: both
+estimate the same image, which the tests use. Point and directional lights are deltas:
+light sampling only.
+
+An index-matched surface (a dielectric interface with the same index and extinction on
+both sides, e.g. an ior-1 solid in air) changes nothing about light: the path crosses it
+without counting a bounce, shadow rays pass through it, and MIS state is kept.
+
+``max_depth`` bounds every bounce on a path: diffuse bounces, reflections and
+refractions. A diffuse vertex after d bounces does next-event estimation and continues
+only if d < max_depth; so with max_depth = 0 a diffuse-only scene renders as with
+Whitted transport. Russian roulette after `RR_DEPTH` bounces (survival probability the
+largest channel of the throughput, at most 1; weight 1 / that) keeps the estimate
+unbiased.
+
+Translucent (dipole) surfaces keep their BSSRDF: a path that meets one from outside
+reflects with probability F_r or ends there in the BSSRDF estimate, as with Whitted
+transport. The irradiance at its probe points remains next-event estimation only (light
+that reaches milk via other surfaces, or focused by glass, is missing there).
+
+Components (`_integrator.COMPONENTS`): "specular" is light reaching the camera along a
+purely specular chain; "diffuse" is every contribution of paths that met at least one
+diffuse surface and end at a light or the environment (next-event estimation and
+BSDF-sampled hits, direct and indirect); "diffusion" and "single" are the BSSRDF terms at
+the translucent event that ends a path, whatever came before it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import _media
+from ._geometry import INF, all_hits, dot, layout, lookup, safe_div, slot_normal, sphere_hits
+from ._integrator import DIM_STEP, Event, Path, _empty_event, _pick, diffuse_albedo, interact, n_steps
+from ._lights import n_random_lights, sample_lights, visible
+from ._sampling import cosine_hemisphere, uniform
+from ._scene import Scene
+
+DIM_PATH = 1 << 24  # random-number dimensions of the diffuse vertices: DIM_PATH + step * stride
+RR_DEPTH = 3  # bounces before Russian roulette starts
+
+
+class PathState(NamedTuple):
+    path: Path
+    pdf: jnp.ndarray  # solid-angle pdf of the BSDF sample that started this segment; 0 after
+    #                   the camera or a reflection/refraction (no light sample can follow it)
+    prev: jnp.ndarray  # (3,) the diffuse vertex that sample left from
+    diffuse: jnp.ndarray  # the path has met a diffuse surface
+    Ls: jnp.ndarray  # (3,) "specular" component gathered so far
+    Ld: jnp.ndarray  # (3,) "diffuse" component gathered so far
+
+
+def _exponent(scene: Scene) -> float:
+    return 2.0 if scene.settings.mis == "power" else 1.0
+
+
+def _light_solid_angle(scene: Scene, light, p):
+    """Solid angle of sphere light `light` seen from p (4 pi from inside it), as
+    `sample_lights` samples it."""
+    sl = scene.sphere_lights
+    v = sl.center[light] - p
+    dc2 = dot(v, v)
+    r2 = sl.radius[light] ** 2
+    sin2 = jnp.clip(safe_div(r2, dc2, 1.0), 0, 1)
+    one_minus_cos = sin2 / (1 + jnp.sqrt(1 - sin2))
+    return 2 * jnp.pi * jnp.where(dc2 > r2, one_minus_cos, 2.0)
+
+
+def _mis(a, b, beta):
+    """Weight of the strategy with (count x pdf) a against b."""
+    a, b = a**beta, b**beta
+    return safe_div(a, a + b, 0.0)
+
+
+def _hit_weight(scene: Scene, ps: PathState, slot):
+    """MIS weight of the light or environment the path meets this step (1 where light
+    sampling could not have made the path)."""
+    S = layout(scene.structure).n_slots
+    mode = scene.settings.mis
+    ls = scene.settings.light_samples
+    sampled = ps.pdf > 0
+    is_light = slot >= S
+    miss = slot < 0
+    if mode == "bsdf":
+        return jnp.ones((), scene.dtype)
+    if mode == "nee":
+        return jnp.where(sampled & (is_light | miss), 0.0, 1.0)
+    beta = _exponent(scene)
+    w = jnp.ones((), scene.dtype)
+    ns = scene.sphere_lights.radius.shape[0]
+    if ns:
+        li = jnp.clip(slot - S, 0, ns - 1)
+        p_light = ls / _light_solid_angle(scene, li, ps.prev)
+        w = jnp.where(sampled & is_light, _mis(ps.pdf, p_light, beta), w)
+    if scene.has_environment:
+        # the environment is light-sampled cosine-weighted about the same normal: the same
+        # pdf as the BSDF sample, light_samples times
+        w = jnp.where(sampled & miss, _mis(1.0, float(ls), beta), w)
+    return w
+
+
+def matched_surface(scene: Scene, table: _media.MediaTable, inside, slot):
+    """Whether the surface of `slot`, met from the media `inside`, is an index-matched
+    dielectric interface (same index and extinction on both sides)."""
+    lay = layout(scene.structure)
+    S = lay.n_slots
+    if not scene.structure.has("dielectric"):
+        return jnp.zeros((), bool)
+    s = jnp.clip(slot, 0, max(S - 1, 0))
+    med = lookup(lay.medium, s, -1)
+    diel = (slot >= 0) & (slot < S) & (lookup(lay.mtype, s, -1) == 2)
+    iface = _media.is_interface(table, inside, med)
+    n1, e1 = _media.current(table, inside)
+    n2, e2 = _media.current(table, _media.toggled(inside, med))
+    return diel & iface & (n1 == n2) & jnp.all(e1 == e2)
+
+
+def shadow(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inward, inside, light):
+    """Light reaching p from along wi within dist (3,): 0 if any surface on the way is
+    anything but an index-matched or a pass-through dielectric surface (or another sphere
+    light is in front), else the Beer-Lambert attenuation of the media crossed."""
+    lay = layout(scene.structure)
+    S = lay.n_slots
+    dt = p.dtype
+    if not scene.structure.has("dielectric"):
+        return jnp.where(visible(scene, p, wi, dist, slot, inward, light), 1.0, 0.0) * jnp.ones(3, dt)
+    t0, t1, p0, p1 = all_hits(scene, p, wi)
+    slots = jnp.arange(S)
+    is_last = slots == slot
+    t0 = jnp.where(is_last, -INF, t0)
+    t1 = jnp.where(is_last & ~inward, -INF, t1)
+    ts = jnp.concatenate([t0, t1])
+    parts = jnp.concatenate([p0, p1])
+    ids = jnp.concatenate([slots, slots])
+    on_path = (ts > 0) & (ts < dist)
+    diel = jnp.asarray(lay.mtype)[ids] == 2
+    blocked = jnp.any(on_path & ~diel)
+    if scene.sphere_lights.radius.shape[0]:
+        lt0, lt1, _, _ = sphere_hits(p, wi, scene.sphere_lights)
+        lt = jnp.where(lt0 > 0, lt0, lt1)
+        others = jnp.arange(lt.shape[0]) != light
+        blocked = blocked | jnp.any(others & (lt > 0) & (lt < dist))
+    key = jnp.where(on_path & diel, ts, INF)
+    order = jnp.argsort(key)
+    medium_of = jnp.asarray(lay.medium)
+
+    def cross(carry, j):
+        T, ins, t_prev, stop = carry
+        t = key[j]
+        real = jnp.isfinite(t)
+        s = ids[j]
+        med = medium_of[s]
+        _, ext = _media.current(table, ins)
+        seg = jnp.where(real, t - t_prev, 0.0)
+        iface = _media.is_interface(table, ins, med)
+        ins2 = _media.toggled(ins, med)
+        n1, e1 = _media.current(table, ins)
+        n2, e2 = _media.current(table, ins2)
+        matched = (n1 == n2) & jnp.all(e1 == e2)
+        T_new = T * jnp.exp(-ext * seg)
+        stop_new = stop | (real & iface & ~matched)
+        return (jnp.where(real, T_new, T), jnp.where(real, ins2, ins), jnp.where(real, t, t_prev), stop_new), None
+
+    T = jnp.ones((3,), dt)
+    (T, ins, t_last, stop), _ = jax.lax.scan(cross, (T, inside, jnp.zeros((), dt), jnp.zeros((), bool)), order)
+    _, ext = _media.current(table, ins)
+    tail = jnp.where(jnp.isfinite(dist), dist - t_last, 0.0)
+    T = T * jnp.exp(-ext * tail)
+    return jnp.where(blocked | stop, 0.0, T)
+
+
+def _sample_kinds(scene: Scene):
+    """Static kind of each sample `sample_lights` returns: 0 delta, 1 sphere light,
+    2 environment."""
+    ls = scene.settings.light_samples
+    n_delta = scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0]
+    ns = scene.sphere_lights.radius.shape[0]
+    return [0] * n_delta + [1] * (ns * ls) + [2] * (ls if scene.has_environment else 0)
+
+
+def next_event(scene: Scene, table, ev: Event, n_f, u):
+    """MIS-weighted next-event estimate of the light a diffuse vertex reflects towards
+    ev.wo, per unit throughput (3,): albedo / pi times the weighted irradiance."""
+    dt = scene.dtype
+    ls = sample_lights(scene, ev.p, n_f, u)
+    if ls.wi.shape[0] == 0:
+        return jnp.zeros(3, dt)
+    cos = dot(ls.wi, n_f[None, :])
+    inward = dot(ls.wi, ev.n[None, :]) < 0
+    T = jax.vmap(lambda w, d, inw, li: shadow(scene, table, ev.p, w, d, ev.slot, inw, ev.inside, li))(
+        ls.wi, ls.dist, inward, ls.light)
+    kinds = jnp.asarray(_sample_kinds(scene))
+    mode = scene.settings.mis
+    k = scene.settings.light_samples
+    p_bsdf = jnp.maximum(cos, 0) / jnp.pi
+    if mode == "nee":
+        w = jnp.ones_like(cos)
+    elif mode == "bsdf":
+        w = jnp.where(kinds == 0, 1.0, 0.0)
+    else:
+        beta = _exponent(scene)
+        w = jnp.ones_like(cos)
+        ns = scene.sphere_lights.radius.shape[0]
+        if ns:
+            li = jnp.clip(ls.light, 0, ns - 1)
+            p_light = k / jax.vmap(lambda j: _light_solid_angle(scene, j, ev.p))(li)
+            w = jnp.where(kinds == 1, _mis(p_light, p_bsdf, beta), w)
+        w = jnp.where(kinds == 2, _mis(float(k), 1.0, beta), w)
+    E = jnp.sum(ls.li * (jnp.maximum(cos, 0) * w)[:, None] * T, axis=0)
+    return diffuse_albedo(scene, ev.p, ev.slot) / jnp.pi * E
+
+
+def _stride(scene: Scene) -> int:
+    return 2 * n_random_lights(scene) + 3  # light samples, the BSDF direction, roulette
+
+
+def _step(scene: Scene, table, ps: PathState, ev: Event, seed, pid, b):
+    sg = jax.lax.stop_gradient
+    dt = scene.dtype
+    lay = layout(scene.structure)
+    S = lay.n_slots
+    st = ps.path
+    it = interact(scene, table, st._replace(L=jnp.zeros_like(st.L)))
+    slot = it.ev.slot
+    # light and environment met this step
+    Le = it.L * _hit_weight(scene, ps, slot)
+    Ls = ps.Ls + jnp.where(ps.diffuse, 0.0, Le)
+    Ld = ps.Ld + jnp.where(ps.diffuse, Le, 0.0)
+    # the Fresnel choice, as with Whitted transport
+    u = uniform(seed, pid, DIM_STEP + b, dt)
+    take_r = ~it.branch | (u < it.R)
+    w_r = jnp.where(it.branch, 1 / sg(jnp.where(it.R > 0, it.R, 1.0)), 1.0)
+    w_t = 1 / sg(jnp.where(it.R < 1, 1 - it.R, 1.0))
+    nxt = _pick(take_r, it.r._replace(thr=it.r.thr * w_r), it.t._replace(thr=it.t.thr * w_t))
+    surf = st.alive & (slot >= 0) & (slot < S)
+    s = jnp.clip(slot, 0, max(S - 1, 0))
+    med = lookup(lay.medium, s, -1)
+    passthrough = surf & (med >= 0) & ~_media.is_interface(table, st.inside, med)
+    matched = surf & matched_surface(scene, table, st.inside, slot)
+    # an index-matched surface: straight on, no bounce counted
+    crossed = it.t._replace(d=st.d, thr=it.ev.w, inward=dot(st.d, it.ev.n) < 0, depth=st.depth, alive=st.alive)
+    nxt = _pick(matched, crossed, nxt)
+    keep = passthrough | matched
+    pdf = jnp.where(keep, ps.pdf, 0.0)
+    prev = ps.prev
+    diffuse = ps.diffuse
+    if scene.structure.has("diffuse"):
+        on = it.ev_diffuse
+        e = it.ev
+        stride = _stride(scene)
+        uu = uniform(seed, pid, DIM_PATH + b * stride + jnp.arange(stride), dt)
+        K = n_random_lights(scene)
+        n_f = jnp.where(dot(e.n, e.wo) >= 0, e.n, -e.n)
+        Ln = next_event(scene, table, e, n_f, uu[: 2 * K].reshape(K, 2))
+        Ld = Ld + jnp.where(on, e.w * Ln, 0.0)
+        wi = cosine_hemisphere(uu[2 * K], uu[2 * K + 1], n_f)
+        cos = dot(wi, n_f)
+        thr = e.w * diffuse_albedo(scene, e.p, e.slot)
+        depth = st.depth + 1
+        q = jnp.where(depth > RR_DEPTH, jnp.clip(jnp.max(sg(thr)), 0.0, 1.0), 1.0)
+        go = on & (st.depth < scene.settings.max_depth) & (cos > 0) & (uu[2 * K + 2] < q)
+        child = Path(o=e.p, d=wi, thr=thr / jnp.where(q > 0, q, 1.0), inside=st.inside, last=e.slot,
+                     inward=dot(wi, e.n) < 0, depth=depth, alive=go, L=jnp.zeros_like(st.L))
+        nxt = _pick(on, child, nxt)
+        pdf = jnp.where(on, jnp.maximum(cos, 0) / jnp.pi, pdf)
+        prev = jnp.where(on, e.p, prev)
+        diffuse = diffuse | on
+    new_ev = it.ev_translucent & ~take_r
+    ev = _pick(new_ev, it.ev._replace(w=it.ev.w * w_t), ev)
+    return PathState(nxt, pdf, prev, diffuse, Ls, Ld), ev
+
+
+def trace_path(scene: Scene, table, paths: Path, seed, pids):
+    """A batch of paths (leading axis R) with path-traced diffuse surfaces. Returns the
+    final `PathState` batch and the translucent events that ended paths. The loop skips
+    its remaining steps once every path of the batch has ended (as `trace_random`)."""
+    R = pids.shape[0]
+    dt = scene.dtype
+    evs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (R, *x.shape)), _empty_event(scene))
+    z3 = jnp.zeros((R, 3), dt)
+    ps = PathState(paths, jnp.zeros((R,), dt), z3, jnp.zeros((R,), bool), z3, z3)
+    one = jax.vmap(lambda p, e, q, b: _step(scene, table, p, e, seed, q, b), in_axes=(0, 0, 0, None))
+
+    def step(carry, b):
+        p, e = carry
+        return jax.lax.cond(jnp.any(p.path.alive), lambda c: one(*c, pids, b), lambda c: c, (p, e)), None
+
+    (ps, ev), _ = jax.lax.scan(step, (ps, evs), jnp.arange(n_steps(scene)))
+    return ps, ev
+
+
+def path_components(scene: Scene, table, paths: Path, seed, pid) -> dict:
+    """Every component of the radiance of a batch of camera paths, each (R, 3)."""
+    ps, ev = trace_path(scene, table, paths, seed, pid)
+    z = jnp.zeros_like(ps.Ls)
+    out = {"specular": ps.Ls, "diffuse": ps.Ld, "diffusion": z, "single": z, "irradiance": z}
+    if scene.structure.has("translucent"):
+        from ._bssrdf import shade_translucent
+
+        on = ev.kind == 2
+        f = jax.vmap(lambda e, q: shade_translucent(scene, table, e, seed, q))
+        dd, ss, E = jax.lax.cond(jnp.any(on), lambda: f(ev, pid), lambda: (z, z, z))
+        out.update(diffusion=jnp.where(on[:, None], ev.w * dd, 0.0), single=jnp.where(on[:, None], ev.w * ss, 0.0),
+                   irradiance=jnp.where(on[:, None], E, 0.0))
+    return out
+
+
+def ray_queries_per_ray(scene: Scene) -> int:
+    """Ray queries of one camera path (masked lanes included): per step a `nearest_hit`
+    and, with diffuse shapes, a shadow ray per light sample; plus one translucent event
+    (`_integrator.ray_queries_per_event` less its diffuse part)."""
+    from ._integrator import ray_queries_per_event
+
+    lights = scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0]
+    K = lights + n_random_lights(scene)
+    diffuse = K if scene.structure.has("diffuse") else 0
+    return n_steps(scene) * (1 + diffuse) + ray_queries_per_event(scene) - diffuse
