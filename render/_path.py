@@ -29,8 +29,10 @@ without counting a bounce, shadow rays pass through it, and MIS state is kept.
 
 ``max_depth`` bounds every bounce on a path: diffuse bounces, reflections and
 refractions. A diffuse vertex after d bounces does next-event estimation and continues
-only if d < max_depth; so with max_depth = 0 a diffuse-only scene renders as with
-Whitted transport. Russian roulette after `RR_DEPTH` bounces (survival probability the
+only if d < max_depth; at the last one (d = max_depth) light sampling alone, unweighted,
+estimates its direct light, since no BSDF sample follows. So with max_depth = 0 a
+diffuse-only scene renders as with Whitted transport, and a vertex's direct light is
+complete at every depth. Russian roulette after `RR_DEPTH` bounces (survival probability the
 largest channel of the throughput, at most 1; weight 1 / that) keeps the estimate
 unbiased.
 
@@ -202,9 +204,11 @@ def _sample_kinds(scene: Scene):
     return [0] * n_delta + [1] * (ns * ls) + [2] * (ls if scene.has_environment else 0)
 
 
-def next_event(scene: Scene, table, ev: Event, n_f, u):
+def next_event(scene: Scene, table, ev: Event, n_f, u, last):
     """MIS-weighted next-event estimate of the light a diffuse vertex reflects towards
-    ev.wo, per unit throughput (3,): albedo / pi times the weighted irradiance."""
+    ev.wo, per unit throughput (3,): albedo / pi times the weighted irradiance. At the
+    `last` vertex of a path (max_depth reached: no BSDF sample follows) every light
+    sample has weight 1."""
     dt = scene.dtype
     ls = sample_lights(scene, ev.p, n_f, u)
     if ls.wi.shape[0] == 0:
@@ -230,6 +234,7 @@ def next_event(scene: Scene, table, ev: Event, n_f, u):
             p_light = k / jax.vmap(lambda j: _light_solid_angle(scene, j, ev.p))(li)
             w = jnp.where(kinds == 1, _mis(p_light, p_bsdf, beta), w)
         w = jnp.where(kinds == 2, _mis(float(k), 1.0, beta), w)
+    w = jnp.where(last, 1.0, w)
     E = jnp.sum(ls.li * (jnp.maximum(cos, 0) * w)[:, None] * T, axis=0)
     return diffuse_albedo(scene, ev.p, ev.slot) / jnp.pi * E
 
@@ -275,14 +280,15 @@ def _step(scene: Scene, table, ps: PathState, ev: Event, seed, pid, b):
         uu = uniform(seed, pid, DIM_PATH + b * stride + jnp.arange(stride), dt)
         K = n_random_lights(scene)
         n_f = jnp.where(dot(e.n, e.wo) >= 0, e.n, -e.n)
-        Ln = next_event(scene, table, e, n_f, uu[: 2 * K].reshape(K, 2))
+        last = st.depth >= scene.settings.max_depth
+        Ln = next_event(scene, table, e, n_f, uu[: 2 * K].reshape(K, 2), last)
         Ld = Ld + jnp.where(on, e.w * Ln, 0.0)
         wi = cosine_hemisphere(uu[2 * K], uu[2 * K + 1], n_f)
         cos = dot(wi, n_f)
         thr = e.w * diffuse_albedo(scene, e.p, e.slot)
         depth = st.depth + 1
         q = jnp.where(depth > RR_DEPTH, jnp.clip(jnp.max(sg(thr)), 0.0, 1.0), 1.0)
-        go = on & (st.depth < scene.settings.max_depth) & (cos > 0) & (uu[2 * K + 2] < q)
+        go = on & ~last & (cos > 0) & (uu[2 * K + 2] < q)
         child = Path(o=e.p, d=wi, thr=thr / jnp.where(q > 0, q, 1.0), inside=st.inside, last=e.slot,
                      inward=dot(wi, e.n) < 0, depth=depth, alive=go, L=jnp.zeros_like(st.L))
         nxt = _pick(on, child, nxt)
