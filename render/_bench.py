@@ -103,8 +103,10 @@ def ray_queries_per_sample(scene) -> int:
       and, per single-scattering sample (``single_samples``, default ``sss_samples``) and
       light sample, an exit ray plus a shadow ray.
     """
-    from ._integrator import n_steps, ray_queries_per_event
+    from ._integrator import n_steps, ray_queries_per_event, ray_queries_per_ray
 
+    if scene.settings.transport == "path":  # a shadow ray per light sample at every step
+        return ray_queries_per_ray(scene)
     steps = n_steps(scene)
     if scene.settings.branching == "tree":
         nodes = 2**steps - 1

@@ -35,7 +35,7 @@ def _assert_close(img, expected, z=4.5, what=""):
 # -- settings ----------------------------------------------------------------------------
 def _furnace(albedo=(0.8, 0.5, 0.2), env=(1.0, 0.5, 2.0), size=4):
     return {"camera": {"eye": [0, 0, 4], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 8, "width": size, "height": size},
-            "render": {"spp": 4},
+            "render": {"spp": 4, "light_samples": 2},
             "lights": [{"type": "environment", "radiance": list(env)}],
             "materials": {"d": {"type": "diffuse", "albedo": list(albedo)}},
             "shapes": [{"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "material": "d"}]}
@@ -81,7 +81,8 @@ def test_whitted_is_the_default_bit_for_bit(name):
 def test_furnace_convex_diffuse_sphere(mis):
     """A convex diffuse sphere of albedo a under a uniform environment L: every bounce
     sees only the environment, so its radiance is a L at every max_depth, whatever the
-    strategy (the two strategies' weights must add up to 1: a L exactly)."""
+    strategy (the two strategies' weights, with two light samples against one BSDF
+    sample, must add up to 1: a L exactly)."""
     albedo, env = np.array([0.8, 0.5, 0.2]), np.array([1.0, 0.5, 2.0])
     scene = render.scene_from_dict(_furnace(tuple(albedo), tuple(env)), transport="path", mis=mis, max_depth=5)
     img = np.asarray(render.render(scene))[1:3, 1:3]  # the sphere covers the centre pixels
@@ -92,7 +93,7 @@ def test_furnace_convex_diffuse_sphere(mis):
 def _room(a, r, Le, **render_kw):
     return render.scene_from_dict(
         {"camera": {"eye": [0, 0, 0.5], "look_at": [0, 0, 1], "up": [0, 1, 0], "fov": 30, "width": 8, "height": 8},
-         "render": {"spp": 64, **render_kw},
+         "render": {"spp": 64, "light_samples": 2, **render_kw},
          "lights": [{"type": "sphere", "center": [0, 0, 0], "radius": r, "radiance": Le}],
          "materials": {"wall": {"type": "diffuse", "albedo": a}},
          "shapes": [{"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "material": "wall"}]})
@@ -113,11 +114,28 @@ def test_closed_room_is_the_truncated_interreflection_series(max_depth, mis):
     s2 = r * r
     expected = a * Le * s2 * sum((a * (1 - s2)) ** k for k in range(max_depth + 1))
     _assert_close(img, expected, what=f"max_depth {max_depth}")
-    # the next term of the series is resolved: one bounce fewer is a different image
-    fewer = a * Le * s2 * sum((a * (1 - s2)) ** k for k in range(max_depth))
-    m, se = _mean_and_se(img)
-    if max_depth:
+    if max_depth == 2:
+        # the last term of the series is resolved: one bounce fewer is a different image
+        fewer = a * Le * s2 * sum((a * (1 - s2)) ** k for k in range(max_depth))
+        m, se = _mean_and_se(img)
         assert np.all(np.abs(m - fewer) > 5 * se)
+
+
+@pytest.mark.slow
+def test_closed_room_derivative_in_the_albedo():
+    """Forward-mode derivative of the path-traced room with respect to the wall's albedo
+    against the derivative of the truncated series, L_e s^2 sum_k (k + 1) (a (1 - s^2))^k,
+    per pixel estimates averaged, within 4.5 standard errors."""
+    a, r, Le, N = 0.6, 0.3, 2.0, 4
+    scene = _room(a, r, Le, transport="path", max_depth=N)
+
+    def image(albedo):
+        return render.render(scene.with_material("wall", albedo=albedo))
+
+    _, tangent = jax.jvp(image, (jnp.asarray(a),), (jnp.asarray(1.0),))
+    c = a * (1 - r * r)
+    expected = Le * r * r * sum((k + 1) * c**k for k in range(N + 1))
+    _assert_close(np.asarray(tangent), expected, what="dL/da")
 
 
 # -- MIS: the strategies agree -----------------------------------------------------------

@@ -137,6 +137,7 @@ VALID = {
     "sss_samples": st.integers(1, 8), "single_samples": st.integers(1, 8), "seed": st.integers(0, 2**40), "chunk_size": st.integers(1, 4096),
     "sampler": st.sampled_from(["independent", "stratified", "cmj"]),
     "branching": st.sampled_from(["random", "tree"]),
+    "transport": st.sampled_from(["whitted", "path"]), "mis": st.sampled_from(["power", "balance", "nee", "bsdf"]),
     "g": st.one_of(st.floats(-0.99, 0.99), st.lists(st.floats(-0.99, 0.99), min_size=3, max_size=3)),
     "ior": st.floats(0.5, 3.0), "radius": st.floats(0.01, 5), "mm_per_unit": st.floats(0.1, 10),
     "preset": st.sampled_from(["wholemilk", "skimmilk", "marble", "ketchup", "regular_milk"]),
