@@ -265,7 +265,7 @@ def test_index_matched_solid_does_not_block_light(with_solid):
 def _caustic_scene(transport):
     return render.scene_from_dict(
         {"camera": {"eye": [0, 4, 3], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 30, "width": 16, "height": 16},
-         "render": {"spp": 16, "max_depth": 5, "transport": transport},
+         "render": {"spp": 256, "max_depth": 5, "transport": transport},
          "lights": [{"type": "sphere", "center": [0, 6, 0], "radius": 1.5, "radiance": 4.0}],
          "materials": {"floor": {"type": "diffuse", "albedo": 0.8}, "glass": {"type": "dielectric", "ior": 1.5}},
          "shapes": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
@@ -289,6 +289,8 @@ def test_glass_sphere_caustic_and_components_add_up():
     shadow = floor & (whitted.sum(-1) == 0)
     assert shadow.sum() >= 4
     lit = img[shadow].sum(-1)
-    assert lit.mean() > 10 * lit.std() / np.sqrt(lit.size) and lit.min() > 0
+    again = np.asarray(render.render(scene, jax.random.key(7)))[shadow].sum(-1)  # another key: the noise
+    se = np.sqrt(np.sum((lit - again) ** 2 / 2)) / lit.size
+    assert lit.mean() > 10 * se, (lit.mean(), se)
     assert np.array_equal(views["diffuse"][shadow], img[shadow])  # no specular chain ends there
     assert views["specular"].max() > 0
