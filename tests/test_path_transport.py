@@ -92,14 +92,14 @@ def test_furnace_convex_diffuse_sphere(mis):
 # -- a closed room: the interreflection series -------------------------------------------
 def _room(a, r, Le, **render_kw):
     return render.scene_from_dict(
-        {"camera": {"eye": [0, 0, 0.5], "look_at": [0, 0, 1], "up": [0, 1, 0], "fov": 30, "width": 8, "height": 8},
-         "render": {"spp": 64, "light_samples": 2, **render_kw},
+        {"camera": {"eye": [0, 0, 0.85], "look_at": [0, 0, 1], "up": [0, 1, 0], "fov": 30, "width": 8, "height": 8},
+         "render": {"spp": 1024, "light_samples": 2, **render_kw},
          "lights": [{"type": "sphere", "center": [0, 0, 0], "radius": r, "radiance": Le}],
          "materials": {"wall": {"type": "diffuse", "albedo": a}},
          "shapes": [{"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "material": "wall"}]})
 
 
-@pytest.mark.parametrize("max_depth, mis", [(2, "power"), pytest.param(0, "power", marks=pytest.mark.slow),
+@pytest.mark.parametrize("max_depth, mis", [(1, "power"), pytest.param(0, "power", marks=pytest.mark.slow),
                                             pytest.param(8, "balance", marks=pytest.mark.slow),
                                             pytest.param(4, "bsdf", marks=pytest.mark.slow)])
 def test_closed_room_is_the_truncated_interreflection_series(max_depth, mis):
@@ -109,12 +109,12 @@ def test_closed_room_is_the_truncated_interreflection_series(max_depth, mis):
     elsewhere. The wall's radiance is uniform: bounce k adds a L_e s^2 (a (1 - s^2))^k,
     and a diffuse vertex after max_depth bounces is the last, so
         L = a L_e s^2 sum_{k=0}^{max_depth} (a (1 - s^2))^k."""
-    a, r, Le = 0.6, 0.3, 2.0
+    a, r, Le = 0.6, 0.7, 2.0  # a large light: both strategies carry weight
     img = np.asarray(render.render(_room(a, r, Le, transport="path", mis=mis, max_depth=max_depth)))
     s2 = r * r
     expected = a * Le * s2 * sum((a * (1 - s2)) ** k for k in range(max_depth + 1))
     _assert_close(img, expected, what=f"max_depth {max_depth}")
-    if max_depth == 2:
+    if max_depth == 1:
         # the last term of the series is resolved: one bounce fewer is a different image
         fewer = a * Le * s2 * sum((a * (1 - s2)) ** k for k in range(max_depth))
         m, se = _mean_and_se(img)
