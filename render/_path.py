@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _media
-from ._geometry import INF, all_hits, dot, layout, lookup, safe_div, slot_normal, sphere_hits
+from ._geometry import INF, all_hits, dot, layout, lookup, safe_div, sphere_hits
 from ._integrator import DIM_STEP, Event, Path, _empty_event, _pick, diffuse_albedo, interact, n_steps
 from ._lights import n_random_lights, sample_lights, visible
 from ._sampling import cosine_hemisphere, uniform
