@@ -4,44 +4,41 @@ Nothing here knows about rays, cameras or images. Conventions: eta = n_inside / 
 coefficients in 1/mm, distances in mm, R_d(r) and area densities in 1/mm^2; per-channel
 parameters are RGB arrays of shape (3,). Functions are written for one sample and lift
 with `jax.vmap`.
+
+Names are imported on first use (PEP 562), so that `import dipole` costs nothing and the
+preset table (`dipole.preset_table()`, plain NumPy) is readable without JAX.
 """
 
-from ._fresnel import (
-    boundary_term as boundary_term,
-    diffuse_fresnel as diffuse_fresnel,
-    diffuse_fresnel_reflectance as diffuse_fresnel_reflectance,
-    diffuse_fresnel_reflectance_fit as diffuse_fresnel_reflectance_fit,
-    fresnel_dielectric as fresnel_dielectric,
-    fresnel_reflectance as fresnel_reflectance,
-    fresnel_transmittance as fresnel_transmittance,
-)
-from ._materials import (
-    ALBEDO_THRESHOLD as ALBEDO_THRESHOLD,
-    Preset as Preset,
-    UnknownPresetError as UnknownPresetError,
-    preset as preset,
-    presets as presets,
-    validity_notes as validity_notes,
-)
-from ._profile import (
-    DipoleCoefficients as DipoleCoefficients,
-    dipole_coefficients as dipole_coefficients,
-    profile as profile,
-    total_diffuse_reflectance as total_diffuse_reflectance,
-)
-from ._sampling import (
-    RADIUS_CDF_MAX as RADIUS_CDF_MAX,
-    max_radius as max_radius,
-    radius_cdf as radius_cdf,
-    radius_pdf as radius_pdf,
-    sample_radius as sample_radius,
-    truncated_diffuse_reflectance as truncated_diffuse_reflectance,
-)
-from ._single import (
-    henyey_greenstein as henyey_greenstein,
-    refracted_exit_distance as refracted_exit_distance,
-    sample_henyey_greenstein as sample_henyey_greenstein,
-    sample_scatter_distance as sample_scatter_distance,
-    scatter_distance_pdf as scatter_distance_pdf,
-    single_scattering as single_scattering,
-)
+import importlib
+
+_NAMES = {
+    "_fresnel": (
+        "boundary_term", "diffuse_fresnel", "diffuse_fresnel_reflectance", "diffuse_fresnel_reflectance_fit",
+        "fresnel_dielectric", "fresnel_reflectance", "fresnel_transmittance",
+    ),
+    "_materials": ("Preset", "UnknownPresetError", "preset", "presets", "validity_notes"),
+    "_table": ("ALBEDO_THRESHOLD", "PresetRow", "preset_table", "preset_units"),
+    "_profile": ("DipoleCoefficients", "dipole_coefficients", "profile", "total_diffuse_reflectance"),
+    "_sampling": (
+        "RADIUS_CDF_MAX", "max_radius", "radius_cdf", "radius_pdf", "sample_radius", "truncated_diffuse_reflectance",
+    ),
+    "_single": (
+        "henyey_greenstein", "refracted_exit_distance", "sample_henyey_greenstein", "sample_scatter_distance",
+        "scatter_distance_pdf", "single_scattering",
+    ),
+}
+_MODULE_OF = {name: module for module, names in _NAMES.items() for name in names}
+__all__ = sorted(_MODULE_OF)
+
+
+def __getattr__(name: str):
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

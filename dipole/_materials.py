@@ -14,17 +14,11 @@ by name before tracing starts.
 
 from __future__ import annotations
 
-import importlib.resources
-import tomllib
-
 import equinox as eqx
 import numpy as np
 from jaxtyping import Float
 
-_TABLES = ("jensen2001", "narasimhan2006")
-
-ALBEDO_THRESHOLD = 0.95
-"""Minimum reduced albedo alpha' below which the diffusion dipole is flagged inaccurate."""
+from ._table import ALBEDO_THRESHOLD as ALBEDO_THRESHOLD, preset_table
 
 
 class UnknownPresetError(ValueError):
@@ -70,42 +64,8 @@ class Preset(eqx.Module):
             raise ValueError(f"Preset {self.name!r}: eta must be a scalar.")
 
 
-def _frozen(values) -> np.ndarray:
-    array = np.asarray(values, dtype=np.float64)
-    array.flags.writeable = False
-    return array
-
-
 def _load() -> dict[str, Preset]:
-    text = importlib.resources.files(__package__).joinpath("data", "materials.toml").read_text()
-    data = tomllib.loads(text)
-    table_of_presets: dict[str, Preset] = {}
-    for table in _TABLES:
-        for key, row in data[table].items():
-            if key in table_of_presets:
-                raise ValueError(f"materials.toml: preset name {key!r} appears twice.")
-            sigma_a = _frozen(row["sigma_a"])
-            if table == "jensen2001":
-                sigma_s = _frozen(row["sigma_s_prime"])  # Jensen's table gives sigma_s'.
-                g = _frozen(np.zeros(3))
-            else:
-                sigma_s = _frozen(row["sigma_s"])
-                g = _frozen(row["g"])
-            sigma_s_prime = sigma_s * (1 - g)
-            alpha_prime = sigma_s_prime / (sigma_s_prime + sigma_a)
-            table_of_presets[key] = Preset(
-                sigma_a=sigma_a,
-                sigma_s=sigma_s,
-                g=g,
-                eta=_frozen(row["eta"]),
-                name=key,
-                label=row["name"],
-                table=table,
-                source=row["source"],
-                notes=tuple(row.get("notes", ())),
-                dipole_valid=bool(np.min(alpha_prime) >= ALBEDO_THRESHOLD),
-            )
-    return table_of_presets
+    return {key: Preset(**row.fields()) for key, row in preset_table().items()}
 
 
 presets: dict[str, Preset] = _load()

@@ -78,19 +78,13 @@ def loss_curve(path, result: FitResult) -> None:
     fig.savefig(os.fspath(path))
 
 
-def write_report(directory, result: FitResult, *, inputs: dict | None = None) -> list[str]:
-    """Write side_by_side.png, loss.png, summary.json, summary.txt and fit_T.exr (the final
-    render of each target, linear) into `directory` (created if missing). Returns the
-    paths written."""
+def write_report(directory, result: FitResult, *, inputs: dict | None = None, plots: bool = True) -> list[str]:
+    """Write fit_T.exr (the final render of each target, linear), summary.json,
+    summary.txt and, with `plots` (they need matplotlib), side_by_side.png and loss.png
+    into `directory` (created if missing). Returns the paths written."""
     directory = os.fspath(directory)
     os.makedirs(directory, exist_ok=True)
     paths = []
-    p = os.path.join(directory, "side_by_side.png")
-    side_by_side(p, result)
-    paths.append(p)
-    p = os.path.join(directory, "loss.png")
-    loss_curve(p, result)
-    paths.append(p)
     for i, img in enumerate(result.images):
         p = os.path.join(directory, f"fit_{i}.exr")
         write_image(p, img)
@@ -104,4 +98,11 @@ def write_report(directory, result: FitResult, *, inputs: dict | None = None) ->
     with open(p, "w", encoding="utf-8") as f:
         f.write(result.summary() + "\n")
     paths.append(p)
+    if plots:
+        p = os.path.join(directory, "side_by_side.png")
+        side_by_side(p, result)
+        paths.append(p)
+        p = os.path.join(directory, "loss.png")
+        loss_curve(p, result)
+        paths.append(p)
     return paths

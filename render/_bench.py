@@ -227,6 +227,8 @@ def bench(scene, *, repeat: int = 5, key=None, compiled: CompiledRender | None =
     `render_kwargs` go to `render.render` (e.g. ``devices=2``)."""
     import jax
 
+    from ._blocks import resolve_devices
+
     if repeat < 1:
         raise ValueError(f"repeat must be >= 1, got {repeat}")
     key = _key(scene, key)
@@ -239,7 +241,7 @@ def bench(scene, *, repeat: int = 5, key=None, compiled: CompiledRender | None =
     return BenchResult(
         scene=scene.source, width=scene.camera.width, height=scene.camera.height, spp=s.spp,
         settings=dataclasses.asdict(s), dtype=str(np.dtype(scene.dtype)), backend=jax.default_backend(),
-        devices=int(render_kwargs.get("devices") or 1), cpu_count=os.cpu_count() or 0,
+        devices=resolve_devices(render_kwargs.get("devices")), cpu_count=os.cpu_count() or 0,
         lower_s=c.lower_s, xla_compile_s=c.compile_s, compile_s=c.total_compile_s,
         render_s=med, render_min_s=min(times), times=times,
         samples_per_s=n / med, ray_queries_per_sample=q, rays_per_s=n * q / med,

@@ -205,7 +205,7 @@ def _remove_quietly(p: str) -> None:
 _ENCODE_ROWS = 256
 
 
-def write_image(path, rgb, *, exposure: float = 0.0) -> None:
+def write_image(path, rgb, *, exposure: float = 0.0, attributes: Mapping[str, str] | None = None) -> None:
     """Write linear Rec.709 radiance ``rgb`` of shape (H, W, 3) to ``path``.
 
     The format follows the extension (case-insensitive):
@@ -216,7 +216,8 @@ def write_image(path, rgb, *, exposure: float = 0.0) -> None:
 
     Raises :class:`ImageError` for an unknown extension, a wrong shape, NaN/Inf pixels,
     a missing or non-writable directory, or any OpenImageIO failure.  The write is
-    atomic (temp file + :func:`os.replace`).
+    atomic (temp file + :func:`os.replace`).  ``attributes`` are recorded in the file as
+    string metadata (OpenImageIO attributes, e.g. PNG text chunks).
     """
     path = os.fspath(path)
     ext = _extension(path, _WRITE_EXTENSIONS, "write")
@@ -248,6 +249,8 @@ def write_image(path, rgb, *, exposure: float = 0.0) -> None:
         spec.attribute("oiio:ColorSpace", "sRGB")
         if ext in (".jpg", ".jpeg"):
             spec.attribute("Compression", f"jpeg:{_JPEG_QUALITY}")
+    for name, value in (attributes or {}).items():
+        spec.attribute(str(name), str(value))
     _atomic_write(path, spec, np.ascontiguousarray(pixels))
 
 

@@ -518,7 +518,7 @@ def _render(scene: Scene, key, progress: bool, aovs: bool, n_devices: int):
     return jax.tree_util.tree_map(lambda x: x.reshape(-1, x.shape[-1])[: W * H].reshape(H, W, x.shape[-1]), out)
 
 
-def render(scene: Scene, key=None, *, progress: bool = False, aovs: bool = False, devices: int | None = 1):
+def render(scene: Scene, key=None, *, progress: bool = False, aovs: bool = False, devices: int | None = None):
     """Render `scene` to a linear RGB image of shape (height, width, 3).
 
     `key` is a `jax.random` key (default: ``jax.random.key(scene.settings.seed)``); the
@@ -531,12 +531,18 @@ def render(scene: Scene, key=None, *, progress: bool = False, aovs: bool = False
     views normal, depth, shape (file index of the first shape hit, -1 for none), fresnel
     (F_t at the first hit) and irradiance (arriving at the BSSRDF samples).
 
-    ``devices``: how many of `jax.devices()` share the pixels (None: all of them). Each
-    device renders a contiguous block of pixels; the image is the same as on one device.
+    ``devices``: how many of `jax.devices()` share the pixels; None (the default) uses
+    every device JAX has, as the command line does. Each device renders a contiguous
+    block of pixels; the image is the same as on one device. On a CPU, JAX has one device
+    unless ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` is set before it starts
+    (the command line sets it to the number of cores for `render` and `bench`).
+
+    Raises ValueError when width * height * spp reaches 2^32 (path ids are 32-bit).
     """
+    from ._blocks import resolve_devices
+    from ._scene import check_path_ids
+
+    check_path_ids(scene.camera.width, scene.camera.height, scene.settings.spp)
     if key is None:
         key = jax.random.key(scene.settings.seed)
-    n = len(jax.devices()) if devices is None else int(devices)
-    if not 1 <= n <= len(jax.devices()):
-        raise ValueError(f"devices must be between 1 and {len(jax.devices())}, got {devices}")
-    return _render(scene, key, progress, aovs, n)
+    return _render(scene, key, progress, aovs, resolve_devices(devices))

@@ -9,36 +9,27 @@ from __future__ import annotations
 import difflib
 import math
 import os
+import sys
 import tomllib
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 import dipole
 
+# plain Python: a scene file is validated before JAX is imported (the array pytrees and
+# JAX itself are imported in the array-building step, `_build`)
 from ._scene import (
     BRANCHING,
     SAMPLERS,
-    Camera,
-    Cylinders,
-    Dielectric,
-    Diffuse,
-    DirectionalLights,
-    Environment,
     MaterialInfo,
-    Mirror,
-    Planes,
-    PointLights,
     RenderSettings,
-    Scene,
     ShapeInfo,
-    SphereLights,
-    Spheres,
     Structure,
-    Translucent,
 )
+
+if TYPE_CHECKING:
+    from ._scene_tree import Scene
 
 
 class SceneError(ValueError):
@@ -260,7 +251,8 @@ def check_material_values(info: MaterialInfo, key: str, value, source: str = "")
     """Value checks shared by the loader and `Scene.with_material` (skipped for traced
     values, which cannot be checked in Python)."""
     where = f"materials.{info.name}"
-    if isinstance(value, jax.core.Tracer):
+    jax = sys.modules.get("jax")  # a traced value exists only once JAX is imported
+    if jax is not None and isinstance(value, jax.core.Tracer):
         return
     try:
         v = np.asarray(value, dtype=np.float64)
@@ -477,19 +469,35 @@ def _stack(rows: list[tuple[str, dict]], fields: dict[str, tuple[int, ...]], dty
             arr = np.stack([np.broadcast_to(np.asarray(r[name], np.float64), shape) for _, r in rows])
         else:
             arr = np.zeros((0, *shape))
+        import jax.numpy as jnp
+
         out[name] = jnp.asarray(arr, dtype=dtype)
     return out
+
+
+class CheckedScene(NamedTuple):
+    """What `check_scene` returns: the validated settings and the image size."""
+
+    settings: RenderSettings
+    width: int
+    height: int
+
+
+RESOLUTION_KEYS = ("width", "height")  # overrides of the camera's image size
 
 
 def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None, **overrides) -> Scene:
     """Build a validated `Scene` from a dictionary with the layout of a scene file.
 
     `overrides` replace keys of the [render] table (spp, max_depth, light_samples,
-    sss_samples, seed, sampler, branching, chunk_size); None is ignored (chunk_size="auto"
-    asks for the automatic chunk size).
+    sss_samples, seed, sampler, branching, chunk_size) and the camera's `width` and
+    `height`; None is ignored (chunk_size="auto" asks for the automatic chunk size).
     `dtype` is the floating type of every leaf (default: float64 when jax x64 is enabled,
     else float32). Raises `SceneError` for anything that does not follow docs/scenes.md.
     """
+    import jax
+    import jax.numpy as jnp
+
     dtype = jnp.result_type(float) if dtype is None else dtype
     # numbers are validated as float64 and again in `dtype`; overflow and underflow in
     # between are caught by those checks, not by numpy warnings
@@ -497,13 +505,24 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None,
         return _scene_from_dict(data, source, np.dtype(jax.dtypes.canonicalize_dtype(dtype)), overrides)
 
 
-def _scene_from_dict(data, source, dtype, overrides) -> Scene:
+def check_dict(data: dict[str, Any], *, source: str = "<dict>", dtype="float32", **overrides) -> CheckedScene:
+    """Every check of `scene_from_dict` (`dtype`: the floating type the leaves must fit,
+    a NumPy name) without building the scene: plain Python and NumPy, no JAX."""
+    with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
+        return _scene_from_dict(data, source, np.dtype(dtype), overrides, build=False)
+
+
+def _scene_from_dict(data, source, dtype, overrides, build=True):
     if not isinstance(data, dict):
         _fail(source, "", f"a scene must be a table, got {_kind_of(data)}")
     _check_keys(data, TOP_KEYS, source, "", what="top-level table")
     if "camera" not in data:
         _fail(source, "", "missing table [camera]")
     cam = _camera(data["camera"], source)
+    for key in RESOLUTION_KEYS:  # load_scene(path, width=64, height=48)
+        if overrides.get(key) is not None:
+            cam[key] = _integer(overrides[key], "", "", f"the {key} override", minimum=1)
+    overrides = {k: v for k, v in overrides.items() if k not in RESOLUTION_KEYS}
     for key in ("eye", "look_at", "up", "fov"):
         _fits(key, cam[key], dtype, source, "camera")
     settings = _settings(data.get("render", {}), source, overrides)
@@ -545,6 +564,31 @@ def _scene_from_dict(data, source, dtype, overrides) -> Scene:
     _warn_thin(in_order, {m.name: (m, params) for m, (_, params) in zip(infos, _rows_by_info(infos, mat_rows))}, source)
 
     env = light_rows["environment"]
+    if not build:  # validation only: the dtype checks `_stack` makes, and no arrays
+        for rows in (*shape_rows.values(), *light_rows.values(), *mat_rows.values()):
+            for where, r in rows:
+                for name, value in r.items():
+                    if _is_number(value) or isinstance(value, np.ndarray):
+                        _fits(name, value, dtype, source, where)
+        return CheckedScene(settings, cam["width"], cam["height"])
+
+    import jax.numpy as jnp
+
+    from ._scene_tree import (
+        Camera,
+        Cylinders,
+        Dielectric,
+        Diffuse,
+        DirectionalLights,
+        Environment,
+        Mirror,
+        Planes,
+        PointLights,
+        Scene,
+        SphereLights,
+        Spheres,
+        Translucent,
+    )
 
     def stack(rows, fields):
         return _stack(rows, fields, dtype, source)
@@ -667,13 +711,7 @@ def _check_priorities(shapes: list[tuple[str, ShapeInfo, dict]], source: str) ->
                       f"'priority' on the inner one higher")
 
 
-def load_scene(path: str | os.PathLike, *, dtype=None, **overrides) -> Scene:
-    """Load and validate a TOML scene file (see docs/scenes.md).
-
-    `overrides` replace [render] keys (spp, seed, max_depth, ...). Raises `SceneError`
-    naming the file, the key and what was expected.
-    """
-    path = os.fspath(path)
+def _read_toml(path: str) -> dict:
     try:
         with open(path, "rb") as f:
             raw = f.read()
@@ -684,9 +722,27 @@ def load_scene(path: str | os.PathLike, *, dtype=None, **overrides) -> Scene:
     except OSError as e:
         raise SceneError(f"{path}: cannot read the scene file ({e.strerror})") from None
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
+        return tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as e:
         raise SceneError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{path}: TOML syntax error: {e}") from None
-    return scene_from_dict(data, source=path, dtype=dtype, **overrides)
+
+
+def load_scene(path: str | os.PathLike, *, dtype=None, **overrides) -> Scene:
+    """Load and validate a TOML scene file (see docs/scenes.md).
+
+    `overrides` replace [render] keys (spp, seed, max_depth, ...) and the camera's
+    resolution (``width=64, height=48``). Raises `SceneError` naming the file, the key
+    and what was expected.
+    """
+    path = os.fspath(path)
+    return scene_from_dict(_read_toml(path), source=path, dtype=dtype, **overrides)
+
+
+def check_scene(path: str | os.PathLike, *, dtype="float32", **overrides) -> CheckedScene:
+    """Every check of `load_scene` (same arguments; `dtype` a NumPy name) without
+    building the scene, and without importing JAX: the command line runs it first, so a
+    bad scene file's error comes at once. Returns the settings and the image size."""
+    path = os.fspath(path)
+    return check_dict(_read_toml(path), source=path, dtype=dtype, **overrides)

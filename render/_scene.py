@@ -7,6 +7,10 @@ leaf: changing it re-uses the compiled render, and `jax.grad` / `jax.jvp` flow t
 
 Shapes and materials are batched by kind (all spheres in one `Spheres` with
 ``center: (N, 3)``), and the Python loop over the handful of kinds unrolls at trace time.
+
+This module holds the static part in plain Python (the loader validates a scene file
+with it before JAX is imported); the array pytrees (`Scene`, `Camera`, `Spheres`, ...)
+live in `render._scene_tree` and are importable from here too (loaded on first use).
 """
 
 from __future__ import annotations
@@ -14,98 +18,10 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
-import numpy as np
-from jaxtyping import Array, Float
-
 SHAPE_KINDS = ("sphere", "plane", "cylinder")
 MATERIAL_TYPES = ("diffuse", "mirror", "dielectric", "translucent")
 SAMPLERS = ("independent", "stratified", "cmj")
 BRANCHING = ("random", "tree")
-
-
-class Camera(eqx.Module):
-    """Pinhole camera. Differentiable: eye, look_at, up, fov (degrees, vertical)."""
-
-    eye: Float[Array, "3"]
-    look_at: Float[Array, "3"]
-    up: Float[Array, "3"]
-    fov: Float[Array, ""]
-    width: int = eqx.field(static=True)
-    height: int = eqx.field(static=True)
-
-
-class Spheres(eqx.Module):
-    """N spheres. Differentiable: center, radius (both move visibility edges)."""
-
-    center: Float[Array, "n 3"]
-    radius: Float[Array, " n"]
-
-
-class Planes(eqx.Module):
-    """N planes bounding the half-space behind `normal` (unit). `u_axis` is the unit
-    in-plane u direction of the checker frame; v = normal x u."""
-
-    point: Float[Array, "n 3"]
-    normal: Float[Array, "n 3"]
-    u_axis: Float[Array, "n 3"]
-
-
-class Cylinders(eqx.Module):
-    """N capped cylinders from `base` along unit `axis` for `height`."""
-
-    base: Float[Array, "n 3"]
-    axis: Float[Array, "n 3"]
-    radius: Float[Array, " n"]
-    height: Float[Array, " n"]
-
-
-class PointLights(eqx.Module):
-    position: Float[Array, "n 3"]
-    intensity: Float[Array, "n 3"]  # W/sr per channel
-
-
-class DirectionalLights(eqx.Module):
-    direction: Float[Array, "n 3"]  # unit, the way the light travels
-    irradiance: Float[Array, "n 3"]  # on a surface facing it
-
-
-class SphereLights(eqx.Module):
-    center: Float[Array, "n 3"]
-    radius: Float[Array, " n"]
-    radiance: Float[Array, "n 3"]
-
-
-class Environment(eqx.Module):
-    radiance: Float[Array, "3"]  # constant radiance of every escaping direction
-
-
-class Diffuse(eqx.Module):
-    albedo: Float[Array, "n 3"]
-    checker_albedo: Float[Array, "n 3"]
-    checker_size: Float[Array, " n"]  # scene units; unused where has_checker is False
-
-
-class Mirror(eqx.Module):
-    reflectance: Float[Array, "n 3"]
-
-
-class Dielectric(eqx.Module):
-    ior: Float[Array, " n"]
-    absorption: Float[Array, "n 3"]  # Beer-Lambert coefficient per scene unit
-
-
-class Translucent(eqx.Module):
-    """Dipole materials. sigma_a, sigma_s in 1/mm (unreduced sigma_s), g per channel,
-    ior of the material, and mm_per_unit (millimetres per scene unit)."""
-
-    sigma_a: Float[Array, "n 3"]
-    sigma_s: Float[Array, "n 3"]
-    g: Float[Array, "n 3"]
-    ior: Float[Array, " n"]
-    mm_per_unit: Float[Array, " n"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,104 +93,30 @@ class Structure:
         return tuple(i for i, s in enumerate(self.shapes) if s.mtype in ("dielectric", "translucent"))
 
 
-class Scene(eqx.Module):
-    """A whole scene. Build it with `render.load_scene` or `render.scene_from_dict`.
-
-    Numeric leaves are differentiable; `structure` and `settings` are static.
-    """
-
-    camera: Camera
-    spheres: Spheres
-    planes: Planes
-    cylinders: Cylinders
-    point_lights: PointLights
-    directional_lights: DirectionalLights
-    sphere_lights: SphereLights
-    environment: Environment
-    diffuse: Diffuse
-    mirror: Mirror
-    dielectric: Dielectric
-    translucent: Translucent
-    structure: Structure = eqx.field(static=True)
-    settings: RenderSettings = eqx.field(static=True)
-    has_environment: bool = eqx.field(static=True, default=False)
-    source: str = eqx.field(static=True, default="<dict>")
-    # the translucent table that BSSRDF sampling uses instead of `translucent` (None:
-    # sample from the current coefficients); see `with_frozen_sampling`
-    frozen_sampling: Translucent | None = None
-
-    # -- convenience for scripts -------------------------------------------------------
-    def with_settings(self, **changes) -> "Scene":
-        """A copy with render settings changed (spp, max_depth, seed, sampler, ...)."""
-        from ._loader import validate_settings
-
-        settings = validate_settings(self.settings.replace(**changes), self.source)
-        return _replace_static(self, settings=settings)
-
-    def with_camera(self, **changes) -> "Scene":
-        """A copy with camera leaves changed, e.g. ``scene.with_camera(fov=30.0)``.
-        width and height are structure and change the compiled program."""
-        cam = self.camera
-        static = {k: changes.pop(k) for k in ("width", "height") if k in changes}
-        for key, value in changes.items():
-            if key not in ("eye", "look_at", "up", "fov"):
-                raise ValueError(f"camera has no key {key!r} (expected eye, look_at, up, fov, width, height)")
-            old = getattr(cam, key)
-            cam = eqx.tree_at(lambda c, k=key: getattr(c, k), cam, jnp.asarray(value, old.dtype).reshape(old.shape))
-        if static:
-            cam = Camera(cam.eye, cam.look_at, cam.up, cam.fov, static.get("width", cam.width), static.get("height", cam.height))
-        return eqx.tree_at(lambda s: s.camera, self, cam)
-
-    def with_frozen_sampling(self, freeze: bool = True) -> "Scene":
-        """A copy whose BSSRDF sampling (probe radii, their pdf, single-scattering
-        distances) uses the translucent coefficients as they are now, held fixed
-        (``freeze=False`` undoes it).
-
-        Sampling never carries a gradient, but by default it follows the current
-        coefficients, so under a fixed key the sample positions move when sigma_a,
-        sigma_s, g or ior change and the image is only piecewise smooth in them. With
-        frozen sampling the samples stay put and the image is a smooth function of the
-        coefficients (the estimator stays unbiased: sample and pdf come from the same
-        frozen profile); what a fit needs. Changing coefficients with `with_material`
-        afterwards leaves the frozen copy as it was."""
-        if not freeze:
-            return _replace_static(self, frozen_sampling=None)
-        return _replace_static(self, frozen_sampling=jax.tree_util.tree_map(jax.lax.stop_gradient, self.translucent))
-
-    def material_params(self, name: str) -> dict[str, Array]:
-        """The numeric parameters of material `name` as a dict of arrays."""
-        info = self.structure.material(name)
-        table = getattr(self, info.mtype)
-        return {f.name: getattr(table, f.name)[info.index] for f in dataclasses.fields(table)}
-
-    def with_material(self, name: str, **values) -> "Scene":
-        """A copy with parameters of material `name` replaced, e.g.
-        ``scene.with_material("milk", sigma_a=[0.001, 0.002, 0.004])``.
-        Recompiles nothing: only array leaves change."""
-        from ._loader import check_material_values
-
-        info = self.structure.material(name)
-        table = getattr(self, info.mtype)
-        valid = [f.name for f in dataclasses.fields(table)]
-        for key, value in values.items():
-            if key not in valid:
-                raise ValueError(f"material {name!r} ({info.mtype}) has no parameter {key!r}; expected one of {valid}")
-            check_material_values(info, key, value, self.source)
-            old = getattr(table, key)
-            new = old.at[info.index].set(jnp.asarray(value, old.dtype) * jnp.ones(old.shape[1:], old.dtype))
-            table = eqx.tree_at(lambda t, k=key: getattr(t, k), table, new)
-        return eqx.tree_at(lambda s: getattr(s, info.mtype), self, table)
-
-    @property
-    def dtype(self):
-        return self.camera.eye.dtype
+MAX_PATH_IDS = 2**32
+"""Path ids (pixel index * spp + sample) are uint32: width * height * spp must stay below."""
 
 
-def _replace_static(scene: Scene, **changes) -> Scene:
-    fields = {f.name: getattr(scene, f.name) for f in dataclasses.fields(scene)}
-    fields.update(changes)
-    return Scene(**fields)
+def check_path_ids(width: int, height: int, spp: int) -> None:
+    """Raise ValueError if width * height * spp camera samples cannot each have a path id."""
+    n = int(width) * int(height) * int(spp)
+    if n >= MAX_PATH_IDS:
+        raise ValueError(
+            f"{width}x{height} at {spp} spp is {n:.3g} camera samples; at most 2^32 - 1 = "
+            f"{MAX_PATH_IDS - 1:.4g} fit this renderer's 32-bit path ids: lower the resolution or spp "
+            f"(render several images with different seeds and average them for more samples)")
 
 
-def empty(n: int, *shape: int, dtype=np.float32) -> np.ndarray:
-    return np.zeros((n, *shape), dtype=dtype)
+
+# the array pytrees, imported from render._scene_tree on first use (PEP 562), so that
+# `from ._scene import Scene` keeps working and importing this module needs no JAX
+_TREE_NAMES = ("Camera", "Spheres", "Planes", "Cylinders", "PointLights", "DirectionalLights", "SphereLights",
+               "Environment", "Diffuse", "Mirror", "Dielectric", "Translucent", "Scene", "_replace_static", "empty")
+
+
+def __getattr__(name: str):
+    if name in _TREE_NAMES:
+        from . import _scene_tree
+
+        return getattr(_scene_tree, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -10,7 +10,7 @@ import pytest
 
 import render
 from render import _bench
-from fit._cli import main
+from glassmilk.__main__ import main
 
 TINY = """
 [camera]

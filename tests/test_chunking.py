@@ -158,8 +158,8 @@ def test_auto_chunk_image_equals_explicit_chunk_image():
 
 # -- the command line ----------------------------------------------------------------------
 def test_cli_memory_refusal_names_the_chunk(tmp_path, capsys, monkeypatch):
-    from fit._cli import main
-    from render import _cli
+    from glassmilk.__main__ import main
+    from glassmilk import common as _cli
 
     monkeypatch.setattr(_cli, "available_memory_bytes", lambda: 1000)  # nothing fits
     path = _tiny(tmp_path)

@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from fit._cli import main
+from glassmilk.__main__ import main
 from render._image_io import read_image
 
 HERE = os.path.dirname(__file__)
@@ -64,7 +64,7 @@ def test_render_and_bench_default_to_every_core(tmp_path):
 
     scene = os.path.join(os.path.dirname(__file__), "..", "examples", "scenes", "glass_sphere.toml")
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    base = [sys.executable, "-m", "fit._cli", "bench", scene, "--resolution", "8x6", "--spp", "1", "--repeat", "1", "--json"]
+    base = [sys.executable, "-m", "glassmilk", "bench", scene, "--resolution", "8x6", "--spp", "1", "--repeat", "1", "--json"]
     out = subprocess.run(base, capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["devices"] == (os.cpu_count() or 1)

@@ -1,5 +1,5 @@
 """The command line under signals: Ctrl-C (SIGINT) during a render and a closed stdout
-(SIGPIPE / BrokenPipeError), run as real subprocesses of `python -m fit._cli` (the
+(SIGPIPE / BrokenPipeError), run as real subprocesses of `python -m glassmilk` (the
 `glassmilk` console script's module).
 
 SIGINT and XLA: Python runs its signal handlers only in the main thread between
@@ -21,7 +21,7 @@ import time
 
 import pytest
 
-from fit._cli import main
+from glassmilk.__main__ import main
 from render import _image_io
 
 HERE = os.path.dirname(__file__)
@@ -31,7 +31,7 @@ pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 
 
 def _cli(*args) -> list[str]:
-    return [sys.executable, "-m", "fit._cli", *args]
+    return [sys.executable, "-m", "glassmilk", *args]
 
 
 def _tiny_scene(tmp_path) -> str:

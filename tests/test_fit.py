@@ -23,7 +23,7 @@ import pytest
 import dipole
 import fit
 import render
-from fit._cli import main as cli_main
+from glassmilk.__main__ import main as cli_main
 from render._image_io import ImageError, read_image, write_image
 
 HERE = os.path.dirname(__file__)

@@ -38,7 +38,7 @@ def test_components_add_up_to_the_image(name, branching):
 
 
 def test_cli_writes_multilayer_exr_and_pngs(tmp_path):
-    from fit._cli import main
+    from glassmilk.__main__ import main
 
     out = tmp_path / "m.png"
     rc = main(["render", os.path.join(SCENES, "milk_sphere.toml"), "-o", str(out), "-q", "--spp", "1",

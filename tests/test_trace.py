@@ -11,7 +11,7 @@ import pytest
 import dipole
 import render
 from render import _trace
-from render._cli import main
+from glassmilk.__main__ import main
 
 HERE = os.path.dirname(__file__)
 GLASS_OF_MILK = os.path.join(HERE, "..", "examples", "scenes", "glass_of_milk.toml")

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import math
+
+from . import common
+from .common import UsageError
 
 
-def register(sub: argparse._SubParsersAction, add_overrides) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "trace", help="print the ray tree of one camera ray (debug cracks, flipped normals, TIR)",
         description="Follow the camera ray through pixel (X, Y) (X column, Y row, (0, 0) top-left) with the "
@@ -21,23 +25,21 @@ def register(sub: argparse._SubParsersAction, add_overrides) -> None:
     p.add_argument("--threshold", type=float, default=1e-3,
                    help="prune branches whose throughput (max over RGB) is below this (default 1e-3)")
     p.add_argument("--plot", metavar="OUT.png", help="draw the tree over a section of the scene (matplotlib)")
-    add_overrides(p)
+    common.add_overrides(p)
     p.set_defaults(func=cmd_trace)
 
 
 def cmd_trace(args) -> int:
-    import math
-
-    from ._cli import UsageError, _load, _setup_jax
-    from ._image_io import check_writable
-    from ._trace import camera_sample_ray, format_tree, plot_tree, trace_ray
-
+    common.check_flags(args)
     if not (math.isfinite(args.threshold) and args.threshold >= 0):
         raise UsageError(f"--threshold must be a finite number >= 0, got {args.threshold}")
     if args.plot:
-        check_writable(args.plot, exts=(".png",))
-    _setup_jax(args)
-    scene = _load(args)
+        common.check_output(args.plot, exts=(".png",), what="plot")
+    common.check_scene(args)
+    common.setup_jax(args)
+    from render import camera_sample_ray, format_tree, plot_tree, trace_ray
+
+    scene = common.load(args)
     x, y = args.pixel
     try:
         o, d = camera_sample_ray(scene, x, y, args.sample)
@@ -49,6 +51,8 @@ def cmd_trace(args) -> int:
           f"threshold {args.threshold:g}: {len(segs)} segments")
     print(format_tree(segs, scene))
     if args.plot:
+        if not common.have_matplotlib():
+            raise UsageError(f"--plot {args.plot}: {common.NO_MATPLOTLIB}; the tree is printed above")
         plot_tree(scene, segs, args.plot, title=f"{args.scene}: pixel ({x}, {y}) {where}")
         print(f"wrote {args.plot}")
     return 0

@@ -1,15 +1,17 @@
-"""The `glassmilk` console script: render's subcommands plus `fit`."""
+"""`glassmilk fit SCENE --target IMG --material NAME -o fitted.toml`: fit scattering
+coefficients of translucent materials to target images (docs/fitting.md)."""
 
 from __future__ import annotations
 
-import argparse
+import os
 import sys
 import time
 
-from render._cli import add_overrides, build_parser, run
+from . import common
+from .common import UsageError
 
 
-def register(sub, add_overrides) -> None:
+def register(sub) -> None:
     """Add ``glassmilk fit`` to the subcommand parsers."""
     p = sub.add_parser(
         "fit", help="fit sigma_a, sigma_s of translucent materials to target images",
@@ -41,24 +43,21 @@ def register(sub, add_overrides) -> None:
     p.add_argument("-o", "--output", required=True, help="fitted materials as TOML ([materials.NAME] tables)")
     p.add_argument("--report", metavar="DIR", help="write side_by_side.png, loss.png, summary.json/.txt, fit_T.exr here")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-step progress")
-    add_overrides(p)
+    common.add_overrides(p)
     p.set_defaults(func=cmd_fit)
 
 
 def cmd_fit(args) -> int:
-    import os
-
-    from render._cli import UsageError, _load, _setup_jax
-
-    from ._report import write_report
-    from ._solve import Stage, fit_materials
-    from ._toml import write_fitted_toml
-
+    common.check_flags(args)
     if not args.output.lower().endswith(".toml"):
         raise UsageError(f"-o {args.output}: the fitted materials are written as TOML; use a .toml file name")
+    if os.path.isdir(args.output):
+        raise UsageError(f"-o {args.output}: is a directory; give a file name, e.g. {os.path.join(args.output, 'fitted.toml')}")
     out_dir = os.path.dirname(os.path.abspath(args.output))
     if not os.path.isdir(out_dir):
         raise UsageError(f"-o {args.output}: directory {out_dir} does not exist")
+    if args.report and os.path.exists(args.report) and not os.path.isdir(args.report):
+        raise UsageError(f"--report {args.report}: exists and is not a directory")
     if args.max_steps < 1:
         raise UsageError(f"--max-steps must be >= 1, got {args.max_steps}")
     if args.resample < 0:
@@ -66,9 +65,13 @@ def cmd_fit(args) -> int:
     loss = args.loss or "l2"
     if loss != "l2" and args.solver != "bfgs":
         raise UsageError(f"--loss {loss} needs --solver bfgs")
+    common.check_scene(args)
+    plots = bool(args.report) and common.have_matplotlib()
+    common.setup_jax(args)
+    from fit import Stage, fit_materials, write_fitted_toml, write_report
+
     schedule = [Stage.parse(s.strip()) for s in args.schedule.split(",")] if args.schedule else None
-    _setup_jax(args)
-    scene = _load(args)
+    scene = common.load(args)
 
     def progress(step, trial, accepted):
         if not args.quiet:
@@ -91,34 +94,12 @@ def cmd_fit(args) -> int:
                       solver=args.solver, loss=loss, exposure=args.exposure, init=args.init, schedule=args.schedule,
                       resample=args.resample,
                       spp=scene.settings.spp, sss_samples=scene.settings.sss_samples, seed=scene.settings.seed)
-        for p in write_report(args.report, res, inputs=inputs):
+        for p in write_report(args.report, res, inputs=inputs, plots=plots):
             print(f"wrote {p}")
     print(f"fit took {elapsed:.1f} s")
     if not res.success:
         print(f"glassmilk fit: warning: the solver did not converge: {res.result}", file=sys.stderr)
+    if args.report and not plots:
+        raise UsageError(f"--report {args.report}: the plots (side_by_side.png, loss.png) need matplotlib, which "
+                         f"is not installed (pip install matplotlib); the fit and the text report were written")
     return 0
-
-
-def main(argv=None) -> int:
-    parser, sub = build_parser()
-    register(sub, add_overrides)
-    return run(parser, argv)
-
-
-def entry() -> None:
-    """The `glassmilk` console script: `main`, then exit with its status. After Ctrl-C
-    (status 130) a render may still be running on XLA's threads; a normal interpreter
-    exit would then tear down under them (std::terminate, SIGABRT), so the process ends
-    at once with os._exit after flushing its output."""
-    import os
-
-    rc = main()
-    if rc == 130:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(130)
-    sys.exit(rc)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    entry()

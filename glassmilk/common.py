@@ -1,0 +1,310 @@
+"""What every `glassmilk` subcommand shares: the render-setting flags, their checks, the
+scene check before JAX starts, JAX's set-up (devices, float64, the compilation cache),
+the output-path check, and `run`, the exit-status contract.
+
+Exit status: 0 on success, 2 on bad input (with a one-line message), 1 on an internal
+error, 130 when interrupted (Ctrl-C), 141 when stdout was closed (``| head``).
+
+Nothing here imports JAX at module level: a subcommand checks its flags and its scene
+file first (plain Python), then calls `setup_jax`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import warnings
+
+# colour-science warns at import when matplotlib is missing ("Matplotlib related API
+# features are not available"); no command needs those features
+warnings.filterwarnings("ignore", message=r'"?Matplotlib"? related API features are not available')
+
+
+class UsageError(ValueError):
+    """Bad command-line input that is not a scene or image problem."""
+
+
+def resolution(text: str) -> tuple[int, int]:
+    """argparse type of ``--resolution WxH``."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT (e.g. 64x48), got {text!r}") from None
+    if w < 1 or h < 1:
+        raise argparse.ArgumentTypeError(f"width and height must be >= 1, got {text!r}")
+    return w, h
+
+
+def add_overrides(p: argparse.ArgumentParser) -> None:
+    """The flags that override the scene's [render] table (and its camera's resolution),
+    plus --devices, --float64 and --no-cache."""
+    g = p.add_argument_group("render settings (override the scene's [render] table)")
+    g.add_argument("--spp", type=int, help="camera samples per pixel")
+    g.add_argument("--seed", type=int, help="random seed (same seed, same image)")
+    g.add_argument("--max-depth", type=int, help="longest chain of specular bounces")
+    g.add_argument("--light-samples", type=int, help="shadow rays per area/environment light")
+    g.add_argument("--sss-samples", type=int, help="BSSRDF probe points per translucent hit")
+    g.add_argument("--single-samples", type=int,
+                   help="single-scattering samples per translucent hit (default: --sss-samples)")
+    g.add_argument("--sampler", choices=("independent", "stratified", "cmj"), help="pixel sample pattern (default cmj)")
+    g.add_argument("--branching", choices=("random", "tree"), help="random Fresnel choice (default) or full ray tree")
+    g.add_argument("--chunk-size", type=int, help="camera rays per chunk (bounds memory; default: picked from the scene, see docs/scenes.md)")
+    g.add_argument("--resolution", type=resolution, metavar="WxH", help="override the camera's width and height")
+    g.add_argument("--float64", action="store_true", help="render in double precision")
+    g.add_argument("--devices", type=int, default=None,
+                   help="split the pixels over this many devices (default: every device; on a CPU render and "
+                        "bench make one host device per core)")
+    g.add_argument("--no-cache", action="store_true",
+                   help="do not use JAX's persistent compilation cache (default: on, in "
+                        "$XDG_CACHE_HOME/glassmilk/jax; GLASSMILK_CACHE_DIR moves it, GLASSMILK_NO_CACHE=1 turns it off)")
+
+
+# flag -> (render setting, smallest valid value)
+_FLAG_MINIMUM = {
+    "--spp": ("spp", 1), "--seed": ("seed", 0), "--max-depth": ("max_depth", 0),
+    "--light-samples": ("light_samples", 1), "--sss-samples": ("sss_samples", 1),
+    "--single-samples": ("single_samples", 1), "--chunk-size": ("chunk_size", 1), "--devices": ("devices", 1),
+}
+
+
+def check_flags(args) -> None:
+    """Refuse a flag's bad value by the flag's name (not as if the scene file said it)."""
+    for flag, (key, minimum) in _FLAG_MINIMUM.items():
+        value = getattr(args, key, None)
+        if value is not None and value < minimum:
+            raise UsageError(f"{flag} must be >= {minimum}, got {value}")
+
+
+def overrides(args) -> dict:
+    """The keyword overrides of `render.load_scene` given by the flags (None: not given)."""
+    res = getattr(args, "resolution", None)
+    return dict(
+        spp=args.spp, seed=args.seed, max_depth=args.max_depth, light_samples=args.light_samples,
+        sss_samples=args.sss_samples, single_samples=args.single_samples, sampler=args.sampler,
+        branching=args.branching, chunk_size=args.chunk_size,
+        width=res[0] if res else None, height=res[1] if res else None,
+    )
+
+
+def check_scene(args):
+    """Validate the scene file with the flags' overrides, in plain Python (JAX is not
+    imported): a bad scene fails at once. Returns `render.check_scene`'s result."""
+    from render import check_scene
+
+    return check_scene(args.scene, dtype="float64" if getattr(args, "float64", False) else "float32",
+                       **overrides(args))
+
+
+def check_output(path: str, exts=(".exr", ".png", ".jpg", ".jpeg"), what: str = "image") -> None:
+    """Refuse an output path that could not be written later: a directory, a missing or
+    read-only directory, an unknown extension (in that order). Plain Python."""
+    if os.path.isdir(path):
+        raise UsageError(f"-o {path}: is a directory; give a file name, e.g. {os.path.join(path, 'out' + exts[0])}")
+    directory = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(directory):
+        raise UsageError(f"{path}: cannot write {what}, directory {directory} does not exist")
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in exts:
+        shown = repr(ext) if ext else "no extension"
+        raise UsageError(f"{path}: cannot write {what}s with {shown}; use one of {', '.join(exts)}")
+    if not os.access(directory, os.W_OK):
+        raise UsageError(f"{path}: cannot write {what}, directory {directory} is not writable")
+
+
+def have_matplotlib() -> bool:
+    """Whether matplotlib (with its Agg backend) can be imported."""
+    try:
+        import matplotlib.backends.backend_agg  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+NO_MATPLOTLIB = "matplotlib is not installed (pip install matplotlib)"
+
+
+def cache_dir(args) -> str | None:
+    """Where JAX's persistent compilation cache lives for this command, or None when it is
+    off (--no-cache, or GLASSMILK_NO_CACHE set to anything but "" or "0"):
+    $GLASSMILK_CACHE_DIR, else $XDG_CACHE_HOME/glassmilk/jax, else ~/.cache/glassmilk/jax."""
+    if getattr(args, "no_cache", False) or os.environ.get("GLASSMILK_NO_CACHE", "") not in ("", "0"):
+        return None
+    d = os.environ.get("GLASSMILK_CACHE_DIR")
+    if not d:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        d = os.path.join(base, "glassmilk", "jax")
+    return d
+
+
+def _enable_cache(path: str) -> None:
+    """JAX's persistent compilation cache in `path`, for every program (no minimum compile
+    time). Safe for concurrent processes: JAX names each entry by its program's hash and
+    never rewrites one; a write here goes to a temporary name first (see `_atomic_puts`).
+    A cache directory that cannot be created turns the cache off (with a warning line)."""
+    import jax
+
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        print(f"glassmilk: warning: compilation cache off, cannot create {path} ({e.strerror})", file=sys.stderr)
+        return
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    _atomic_puts()
+
+
+def _atomic_puts() -> None:
+    """Make the file cache's writes atomic (temporary file + os.replace), so that a second
+    process reading an entry while the first writes it reads nothing (a miss) or the whole
+    entry, never half of one. JAX's own `put` writes the final name directly."""
+    try:
+        from jax._src import lru_cache
+    except ImportError:  # pragma: no cover - another JAX layout: keep its own writes
+        return
+    cls = lru_cache.LRUCache
+    if getattr(cls, "_glassmilk_atomic", False) or not hasattr(cls, "put"):
+        return
+    original = cls.put
+
+    def put(self, key, value):
+        if getattr(self, "eviction_enabled", False):
+            return original(self, key, value)  # JAX holds a file lock then
+        final = self.path / f"{key}{lru_cache._CACHE_SUFFIX}"
+        if final.exists():
+            return
+        tmp = self.path / f".{key}.{os.getpid()}.tmp"
+        try:
+            tmp.write_bytes(value)
+            os.replace(tmp, final)
+        except OSError:
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+
+    cls.put = put
+    cls._glassmilk_atomic = True
+
+
+ALL_DEVICES_COMMANDS = ("render", "bench")  # where a CPU gets one host device per core
+
+
+def setup_jax(args) -> None:
+    """Set JAX up for a command, after its flags and scene were checked: the compilation
+    cache (`cache_dir`), float64, and the devices. The rule for devices is
+    `render.render`'s: --devices N uses N of JAX's devices, none given uses all of them.
+    On a CPU, `render` and `bench` first ask XLA for one host device per core
+    (``os.cpu_count()``; XLA reads the flag when its backend starts, so in a process that
+    already started JAX it is the devices there are); on a GPU machine JAX has every GPU.
+    Sets ``args.devices`` to the number used."""
+    devices = getattr(args, "devices", None)
+    if devices is not None and devices < 1:
+        raise UsageError(f"--devices must be >= 1, got {devices}")
+    command = getattr(args, "command", None)
+    want = devices if devices is not None else ((os.cpu_count() or 1) if command in ALL_DEVICES_COMMANDS else None)
+    if want and want > 1:
+        # on the CPU, one host device per core: read when jax's backend starts (first use)
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_force_host_platform_device_count" not in flags:
+            os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={want}".strip()
+    import jax
+
+    cache = cache_dir(args) if getattr(args, "use_cache", True) else None
+    if cache:
+        _enable_cache(cache)
+    if getattr(args, "float64", False):
+        jax.config.update("jax_enable_x64", True)
+    if devices is not None and devices > len(jax.devices()):
+        raise UsageError(f"--devices {devices}: only {len(jax.devices())} device(s) available")
+    args.devices = len(jax.devices()) if devices is None else devices
+
+
+def load(args):
+    """The scene of ``args.scene`` with the flags' overrides, in the precision asked for."""
+    import jax.numpy as jnp
+
+    from render import load_scene
+
+    dtype = jnp.float64 if getattr(args, "float64", False) else jnp.float32
+    return load_scene(args.scene, dtype=dtype, **overrides(args))
+
+
+def available_memory_bytes() -> int:
+    """MemAvailable from /proc/meminfo (Linux), else the physical memory size."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def stdout_gone(known: bool = False) -> bool:
+    """Flush stdout; if its reader has gone away (a closed pipe: ``glassmilk ... | head``;
+    ``known``: a write already failed), point stdout at /dev/null so that no later write
+    and not the interpreter's own flush at exit fail again (the recipe of the Python
+    docs' note on SIGPIPE), and return True."""
+    if not known:
+        try:
+            sys.stdout.flush()
+            return False
+        except BrokenPipeError:
+            pass
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # stdout without a file descriptor (replaced in-process)
+        pass
+    return True
+
+
+def run(parser: argparse.ArgumentParser, argv=None) -> int:
+    """Parse argv and run the chosen subcommand with the exit-status contract: 0 on
+    success, 2 on bad input (one line on stderr), 1 on an internal error (one line, and
+    the traceback only with GLASSMILK_DEBUG=1), 130 after Ctrl-C (SIGINT; one line,
+    nothing written after it), and 141 (128 + SIGPIPE, the status a shell reports for a
+    command killed by SIGPIPE) when stdout is a pipe whose reader has gone away: quietly,
+    with no message. Outputs written before that (the image, whose "wrote ..." line is
+    printed after it) stay.
+
+    Ctrl-C during compilation or one block of the compiled render is handled when XLA's
+    call returns: Python raises KeyboardInterrupt in the main thread between bytecodes only."""
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit:  # --help / --version printed, or a usage error
+        if stdout_gone():
+            return 141
+        raise
+    try:
+        status = int(args.func(args) or 0)
+        if stdout_gone():  # a closed pipe shows here when stdout is buffered, not at exit
+            return 141
+        return status
+    except BrokenPipeError:  # a print to a closed stdout (unbuffered, or a full buffer)
+        stdout_gone(known=True)
+        return 141
+    except ValueError as e:  # UsageError, SceneError, ImageError, FitError and the library's checks
+        print(f"glassmilk {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print(f"glassmilk {args.command}: error: out of memory; lower the resolution, spp or --chunk-size",
+              file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        if "render._progress" in sys.modules:
+            sys.modules["render._progress"].stop()  # a computation may still be running and reporting
+        print(f"glassmilk {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # internal errors
+        if os.environ.get("GLASSMILK_DEBUG", "") not in ("", "0"):
+            import traceback
+
+            traceback.print_exc()
+        print(f"glassmilk {args.command}: internal error: {type(e).__name__}: {e} "
+              f"(GLASSMILK_DEBUG=1 shows the traceback)", file=sys.stderr)
+        return 1

@@ -1,0 +1,124 @@
+"""A render compiled once and run block by block: what the command line uses.
+
+`render.render` traces the whole image in one compiled call. `BlockRender` compiles one
+program for a block of pixels (a contiguous run of chunks on each device) and calls it
+once per block, so that
+
+* compilation is timed by itself (`compile_seconds`), before any pixel is traced;
+* progress and the remaining time come from the blocks done, measured from the first
+  block's start: render time only, monotone on any number of devices;
+* the program has no host callbacks, so JAX's persistent compilation cache can keep it
+  (a program with callbacks is never cached);
+* Ctrl-C takes effect between blocks;
+* the device holds one block's pixels, the host the image.
+
+The image is the same as `render.render`'s with the same key and devices: random
+numbers depend on the pixel and sample index only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._integrator import _render_pixels, chunk_layout, chunk_size, n_steps
+from ._sampling import seed_from_key
+from ._scene import MAX_PATH_IDS, Scene, check_path_ids  # noqa: F401 (re-exported)
+
+def resolve_devices(devices: int | None) -> int:
+    """The one rule for devices, shared by `render.render` and the command line: None
+    means every device JAX has (`jax.devices()`), an integer that many of them."""
+    available = len(jax.devices())
+    n = available if devices is None else int(devices)
+    if not 1 <= n <= available:
+        raise ValueError(f"devices must be between 1 and {available}, got {devices}")
+    return n
+
+
+def _block(scene: Scene, key, start, aovs: bool, n_devices: int, ppc: int, nb: int):
+    """Pixels start .. start + n_devices * nb * ppc - 1 (flat indices), nb chunks of ppc
+    pixels per device; each output flattened to (pixels, channels)."""
+    seed = seed_from_key(key)
+
+    def run(scene, seed, pixels):
+        return jax.lax.map(lambda pix: _render_pixels(scene, seed, pix, aovs), pixels)
+
+    pixels = (start + jnp.arange(n_devices * nb * ppc, dtype=jnp.uint32)).reshape(n_devices * nb, ppc)
+    if n_devices > 1:
+        from jax.sharding import NamedSharding, PartitionSpec as P
+
+        mesh = jax.make_mesh((n_devices,), ("pixels",), devices=jax.devices()[:n_devices],
+                             axis_types=(jax.sharding.AxisType.Auto,))
+        pixels = jax.lax.with_sharding_constraint(pixels, NamedSharding(mesh, P("pixels")))
+        out = jax.shard_map(run, mesh=mesh, in_specs=(P(), P(), P("pixels")), out_specs=P("pixels"),
+                            check_vma=False)(scene, seed, pixels)
+    else:
+        out = run(scene, seed, pixels)
+    return jax.tree_util.tree_map(lambda x: x.reshape(-1, x.shape[-1]), out)
+
+
+class BlockRender:
+    """Compile the render of `scene` for blocks of pixels; `run` renders the image.
+
+    `blocks`: about how many calls the image takes (fewer for small images: at least one
+    chunk per device per block). `devices` follows `resolve_devices`. After construction:
+    `compile_seconds`, `memory_bytes` (XLA's estimate for one block's program:
+    arguments, outputs and temporaries), `n_blocks`, `pixels_per_block`, `chunk_size`
+    (camera rays per chunk, the scene's or the automatic one) and `rays_per_pixel` (the
+    fewest camera rays a chunk holds: one pixel's)."""
+
+    def __init__(self, scene: Scene, key=None, *, aovs: bool = False, devices: int | None = None,
+                 blocks: int = 32):
+        cam = scene.camera
+        check_path_ids(cam.width, cam.height, scene.settings.spp)
+        self.scene = scene
+        self.key = jax.random.key(scene.settings.seed) if key is None else key
+        self.aovs = aovs
+        self.n_devices = resolve_devices(devices)
+        self.ppc, nchunks = chunk_layout(scene, self.n_devices)
+        self.chunk_size = chunk_size(scene)
+        self.rays_per_pixel = scene.settings.spp * (2 ** n_steps(scene) if scene.settings.branching == "tree" else 1)
+        self.nb = max(1, math.ceil(nchunks / max(1, blocks)))  # chunks per device per block
+        self.n_blocks = math.ceil(nchunks / self.nb)
+        self.pixels_per_block = self.n_devices * self.nb * self.ppc
+        # blocks of whole chunks: chunk c of device d covers the same pixels in every layout
+        self.n_pixels = cam.width * cam.height
+        t0 = time.perf_counter()
+        start = jnp.zeros((), jnp.uint32)
+        n, ppc, nb = self.n_devices, self.ppc, self.nb
+        fn = eqx.filter_jit(lambda sc, k, st: _block(sc, k, st, aovs, n, ppc, nb))
+        self._compiled = fn.lower(scene, self.key, start).compile()
+        self.compile_seconds = time.perf_counter() - t0
+        try:
+            ma = self._compiled.compiled.memory_analysis()
+            self.memory_bytes = int(ma.temp_size_in_bytes + ma.output_size_in_bytes + ma.argument_size_in_bytes)
+        except Exception:  # pragma: no cover - a backend without the analysis
+            self.memory_bytes = 0
+
+    def _call(self, i: int):
+        start = jnp.asarray(min(i * self.pixels_per_block, MAX_PATH_IDS - 1), jnp.uint32)
+        return self._compiled(self.scene, self.key, start)
+
+    def run(self, progress=None):
+        """The image (height, width, 3), or with ``aovs=True`` the dict of `render.render`,
+        as NumPy arrays. ``progress(done, total)`` is called after each block."""
+        cam = self.scene.camera
+        out = None
+        pending = self._call(0)
+        for i in range(self.n_blocks):
+            nxt = self._call(i + 1) if i + 1 < self.n_blocks else None  # queued while this one is copied
+            host = jax.tree_util.tree_map(np.asarray, pending)
+            if out is None:
+                out = jax.tree_util.tree_map(
+                    lambda x: np.empty((self.n_blocks * self.pixels_per_block, x.shape[-1]), x.dtype), host)
+            lo = i * self.pixels_per_block
+            jax.tree_util.tree_map(lambda o, h: o.__setitem__(slice(lo, lo + h.shape[0]), h), out, host)
+            pending = nxt
+            if progress is not None:
+                progress(i + 1, self.n_blocks)
+        return jax.tree_util.tree_map(lambda x: x[: self.n_pixels].reshape(cam.height, cam.width, x.shape[-1]), out)
