@@ -106,7 +106,7 @@ def check_output(path: str, exts=(".exr", ".png", ".jpg", ".jpeg"), what: str = 
         raise UsageError(f"{path}: cannot write {what}, directory {directory} does not exist")
     ext = os.path.splitext(path)[1].lower()
     if ext not in exts:
-        shown = repr(ext) if ext else "no extension"
+        shown = f"extension {ext!r}" if ext else "no extension"
         raise UsageError(f"{path}: cannot write {what}s with {shown}; use one of {', '.join(exts)}")
     if not os.access(directory, os.W_OK):
         raise UsageError(f"{path}: cannot write {what}, directory {directory} is not writable")

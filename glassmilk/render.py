@@ -12,7 +12,7 @@ from .common import UsageError
 
 AOVS = ("normal", "depth", "shape", "fresnel", "irradiance", "specular", "diffuse", "diffusion", "single")
 VIEWS_SCALED = ("normal", "depth", "shape", "fresnel")  # PNGs of these are mapped to [0, 1], not exposed
-DEPTH_PERCENTILE = 99.0  # the depth PNG's white: this percentile of the finite depths of hit pixels
+DEPTH_PERCENTILE = 90.0  # the depth PNG's white: this percentile of the finite depths of hit pixels
 MEMORY_FRACTION = 0.8  # refuse a render whose estimate passes this fraction of the free memory
 
 
@@ -26,7 +26,7 @@ def register(sub) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p.add_argument("--aov", metavar="VIEWS",
                    help="also write debugging views: a comma list of " + ", ".join(AOVS) + " (or 'all'), into "
-                        "OUT_aov.exr and OUT_<view>.png (the depth PNG is scaled by its 99th percentile, "
+                        "OUT_aov.exr and OUT_<view>.png (the depth PNG is scaled by its 90th percentile, "
                         "recorded in the file as glassmilk:depth_scale)")
     common.add_overrides(p)
     p.set_defaults(func=cmd_render)
@@ -192,8 +192,9 @@ def cmd_render(args) -> int:
 
     key = jax.random.key(s.seed)
     t0 = time.perf_counter()
+    job = BlockRender(scene, key, aovs=bool(views), devices=args.devices, compile=False)
     _CACHE_HITS[0] = 0  # from here on: the render's own program
-    job = BlockRender(scene, key, aovs=bool(views), devices=args.devices)
+    job.compile()
     _check_memory(job, scene, itemsize, views, ext)
     progress.compiled(job.compile_seconds, cached=_CACHE_HITS[0] > 0)
     out = job.run(progress)

@@ -66,14 +66,15 @@ class BlockRender:
     """Compile the render of `scene` for blocks of pixels; `run` renders the image.
 
     `blocks`: about how many calls the image takes (fewer for small images: at least one
-    chunk per device per block). `devices` follows `resolve_devices`. After construction:
+    chunk per device per block). `devices` follows `resolve_devices`. After compilation
+    (by the constructor, or by `compile` where ``compile=False``):
     `compile_seconds`, `memory_bytes` (XLA's estimate for one block's program:
     arguments, outputs and temporaries), `n_blocks`, `pixels_per_block`, `chunk_size`
     (camera rays per chunk, the scene's or the automatic one) and `rays_per_pixel` (the
     fewest camera rays a chunk holds: one pixel's)."""
 
     def __init__(self, scene: Scene, key=None, *, aovs: bool = False, devices: int | None = None,
-                 blocks: int = 32):
+                 blocks: int = 32, compile: bool = True):
         cam = scene.camera
         check_path_ids(cam.width, cam.height, scene.settings.spp)
         self.scene = scene
@@ -92,13 +93,26 @@ class BlockRender:
         start = jnp.zeros((), jnp.uint32)
         n, ppc, nb = self.n_devices, self.ppc, self.nb
         fn = eqx.filter_jit(lambda sc, k, st: _block(sc, k, st, aovs, n, ppc, nb))
-        self._compiled = fn.lower(scene, self.key, start).compile()
-        self.compile_seconds = time.perf_counter() - t0
-        try:
-            ma = self._compiled.compiled.memory_analysis()
-            self.memory_bytes = int(ma.temp_size_in_bytes + ma.output_size_in_bytes + ma.argument_size_in_bytes)
-        except Exception:  # pragma: no cover - a backend without the analysis
-            self.memory_bytes = 0
+        self._lowered = fn.lower(scene, self.key, start)
+        self.lower_seconds = time.perf_counter() - t0
+        self._compiled = None
+        self.memory_bytes = 0
+        if compile:
+            self.compile()
+
+    def compile(self) -> "BlockRender":
+        """Compile the lowered program (done by the constructor unless ``compile=False``):
+        sets `compile_seconds` (tracing included) and `memory_bytes`."""
+        if self._compiled is None:
+            t0 = time.perf_counter()
+            self._compiled = self._lowered.compile()
+            self.compile_seconds = self.lower_seconds + time.perf_counter() - t0
+            try:
+                ma = self._compiled.compiled.memory_analysis()
+                self.memory_bytes = int(ma.temp_size_in_bytes + ma.output_size_in_bytes + ma.argument_size_in_bytes)
+            except Exception:  # pragma: no cover - a backend without the analysis
+                self.memory_bytes = 0
+        return self
 
     def _call(self, i: int):
         start = jnp.asarray(min(i * self.pixels_per_block, MAX_PATH_IDS - 1), jnp.uint32)

@@ -167,8 +167,9 @@ def test_cli_memory_refusal_names_the_chunk(tmp_path, capsys, monkeypatch):
     assert main(["render", path, "-o", str(out), "-q"]) == 2
     err = capsys.readouterr().err
     auto = auto_chunk_size(render.load_scene(path))
-    assert "--chunk-size" in err and f"(now auto: {auto})" in err and "Traceback" not in err
+    # no chunk size can help here: the refusal names the chunk and suggests none
+    assert "--chunk-size" not in err and f"(now auto: {auto};" in err and "Traceback" not in err
     assert main(["render", path, "-o", str(out), "-q", "--chunk-size", "12"]) == 2  # --chunk-size wins
     err = capsys.readouterr().err
-    assert "(now 12)" in err
+    assert "(now 12;" in err
     assert not out.exists()

@@ -300,24 +300,40 @@ def test_depth_png_is_scaled_by_a_percentile_recorded_in_the_file(tmp_path):
     out = tmp_path / "d.exr"
     assert main(["render", GLASS, "-o", str(out), "-q", "--spp", "1", "--resolution", "64x48", "--aov", "depth",
                  "--no-cache"]) == 0
-    depth = render.read_exr_layers(str(tmp_path / "d_aov.exr"))["depth"][..., 0]
-    hit = depth[np.isfinite(depth) & (depth > 0)]
-    want = float(np.percentile(hit.astype(np.float64), 99))
-    assert want < 0.5 * hit.max()  # the floor's horizon is far: scaling by the maximum darkens the rest
+    depth = render.read_exr_layers(str(tmp_path / "d_aov.exr"))["depth"].reshape(48, 64)
+    mask = np.isfinite(depth) & (depth > 0)
+    want = float(np.percentile(depth[mask].astype(np.float64), render_cmd.DEPTH_PERCENTILE))
+    assert np.median(depth[mask]) < 0.05 * depth[mask].max()  # the horizon: the maximum would blacken the rest
     spec = oiio.ImageInput.open(str(tmp_path / "d_depth.png")).spec()
     assert float(spec.getattribute("glassmilk:depth_scale")) == pytest.approx(want, rel=1e-6)
     assert "depth /" in spec.getattribute("ImageDescription")
-    png = render.read_image(str(tmp_path / "d_depth.png"))[..., 0]
-    mask = np.isfinite(depth) & (depth > 0)
-    # a linear map: each hit pixel shows depth / scale (8-bit sRGB, clipped at white)
-    np.testing.assert_allclose(png[mask], np.clip(depth[mask] / want, 0, 1), atol=0.02)
+    png = render.srgb_encode(render.read_image(str(tmp_path / "d_depth.png"))[..., 0])  # the stored 8-bit values
+    # a linear map: each hit pixel stores depth / scale, clipped at white
+    np.testing.assert_allclose(png[mask], np.clip(depth[mask] / want, 0, 1), atol=1 / 255)
+    assert np.median(png[mask]) > 0.1
 
 
 # -- the compilation cache -----------------------------------------------------------------------
-def test_compilation_cache_shared_by_concurrent_processes_then_warm(tmp_path):
+def test_compilation_cache_cold_then_warm(tmp_path):
+    """The first render on an empty cache compiles and stores the program; the next
+    process loads it from the cache (and says so) and writes the same image."""
+    scene = _tiny(tmp_path)
+    env = _env(GLASSMILK_CACHE_DIR=str(tmp_path / "cache"))
+    cold = _run("render", scene, "-o", str(tmp_path / "c.exr"), "--spp", "1", env=env)
+    assert cold.returncode == 0 and "compiled in" in cold.stderr, cold.stderr
+    assert "(from the compilation cache)" not in cold.stderr
+    entries = os.listdir(tmp_path / "cache")
+    assert any(e.endswith("-cache") for e in entries) and not [e for e in entries if e.endswith(".tmp")]
+    warm = _run("render", scene, "-o", str(tmp_path / "w.exr"), "--spp", "1", env=env)
+    assert warm.returncode == 0 and "(from the compilation cache)" in warm.stderr, warm.stderr
+    assert np.array_equal(render.read_image(str(tmp_path / "w.exr")), render.read_image(str(tmp_path / "c.exr")))
+
+
+@pytest.mark.slow
+def test_compilation_cache_shared_by_concurrent_processes_and_turned_off(tmp_path):
     """Two renders started at once on an empty cache both succeed with the same image and
-    leave whole entries only; the next run loads the program from the cache; --no-cache
-    and GLASSMILK_NO_CACHE leave a cache directory alone."""
+    leave whole entries only (no temporary files); --no-cache and GLASSMILK_NO_CACHE=1
+    leave a cache directory alone. (Slow: four fresh processes.)"""
     scene = _tiny(tmp_path)
     cache = tmp_path / "cache"
     env = _env(GLASSMILK_CACHE_DIR=str(cache))
@@ -331,9 +347,6 @@ def test_compilation_cache_shared_by_concurrent_processes_then_warm(tmp_path):
     assert np.array_equal(a, b)
     entries = os.listdir(cache)
     assert any(e.endswith("-cache") for e in entries) and not [e for e in entries if e.endswith(".tmp")]
-    warm = _run("render", scene, "-o", str(tmp_path / "w.exr"), "--spp", "1", env=env)
-    assert warm.returncode == 0 and "(from the compilation cache)" in warm.stderr, warm.stderr
-    assert np.array_equal(render.read_image(str(tmp_path / "w.exr")), a)
     off = tmp_path / "off"
     for extra, flags in (({}, ["--no-cache"]), ({"GLASSMILK_NO_CACHE": "1"}, [])):
         out = _run("render", scene, "-o", str(tmp_path / "n.exr"), "-q", "--spp", "1", *flags,

@@ -58,8 +58,8 @@ def _env(buffered: bool = False) -> dict:
 
 
 def _interrupt_when(out, needle: str, timeout: float = 120.0):
-    """Start `glassmilk render GLASS -o out` (64 spp in chunks of 16384 rays: 192 chunks,
-    seconds of rendering after the first), wait for a stderr line containing `needle`,
+    """Start `glassmilk render GLASS -o out` (64 spp in chunks of 16384 rays, rendered in
+    32 blocks: seconds of rendering after the first), wait for a stderr line containing `needle`,
     send SIGINT, and return (status, stdout, stderr)."""
     cmd = _cli("render", GLASS, "-o", str(out), "--spp", "64", "--chunk-size", "16384")
     with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()) as proc:
@@ -101,7 +101,7 @@ def _assert_interrupted(rc, stdout, stderr):
 
 
 @pytest.mark.parametrize("stage, needle", [
-    ("rendering", "chunk "),  # the first progress line: the compiled render is running
+    ("rendering", "block "),  # the first progress line: the compiled render is running
     ("tracing", "spp 64"),  # the header line, printed just before the render is traced
 ])                            # (Python: the KeyboardInterrupt comes at once) and compiled
 def test_sigint_exits_130_and_writes_nothing(tmp_path, stage, needle):
@@ -117,7 +117,7 @@ def test_sigint_leaves_an_existing_output_untouched(tmp_path):
     old = b"an older render, byte for byte\n" * 100
     out.write_bytes(old)
     mtime = out.stat().st_mtime_ns
-    rc, stdout, stderr = _interrupt_when(out, "chunk ")
+    rc, stdout, stderr = _interrupt_when(out, "block ")
     _assert_interrupted(rc, stdout, stderr)
     assert out.read_bytes() == old and out.stat().st_mtime_ns == mtime
     assert os.listdir(tmp_path) == ["glass.exr"]
