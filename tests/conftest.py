@@ -1,4 +1,9 @@
 import itertools
+import os
+
+# the command line, run in-process by tests, must not turn this process over to the
+# user's persistent compilation cache (tests of the cache run subprocesses with their own)
+os.environ.setdefault("GLASSMILK_NO_CACHE", "1")
 
 import jax
 import jax.random as jr
