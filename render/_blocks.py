@@ -40,9 +40,21 @@ def resolve_devices(devices: int | None) -> int:
     return n
 
 
+def _prepare(scene: Scene) -> Scene:
+    """The per-render preparation of `_integrator._render` (the tabulated profiles of
+    render._pbd, built once per render, where the renderer has them)."""
+    try:
+        from ._pbd import attach_tables
+    except ImportError:
+        return scene
+    return attach_tables(scene)
+
+
 def _block(scene: Scene, key, start, aovs: bool, n_devices: int, ppc: int, nb: int):
     """Pixels start .. start + n_devices * nb * ppc - 1 (flat indices), nb chunks of ppc
-    pixels per device; each output flattened to (pixels, channels)."""
+    pixels per device; each output flattened to (pixels, channels). Prepares the scene as
+    `_integrator._render` does before its chunk loop (`_prepare`)."""
+    scene = _prepare(scene)
     seed = seed_from_key(key)
 
     def run(scene, seed, pixels):
