@@ -158,8 +158,8 @@ def test_auto_chunk_image_equals_explicit_chunk_image():
 
 # -- the command line ----------------------------------------------------------------------
 def test_cli_memory_refusal_names_the_chunk(tmp_path, capsys, monkeypatch):
-    from fit._cli import main
-    from render import _cli
+    from glassmilk.__main__ import main
+    from glassmilk import common as _cli
 
     monkeypatch.setattr(_cli, "available_memory_bytes", lambda: 1000)  # nothing fits
     path = _tiny(tmp_path)
@@ -167,8 +167,9 @@ def test_cli_memory_refusal_names_the_chunk(tmp_path, capsys, monkeypatch):
     assert main(["render", path, "-o", str(out), "-q"]) == 2
     err = capsys.readouterr().err
     auto = auto_chunk_size(render.load_scene(path))
-    assert "--chunk-size" in err and f"(now auto: {auto})" in err and "Traceback" not in err
+    # no chunk size can help here: the refusal names the chunk and suggests none
+    assert "--chunk-size" not in err and f"(now auto: {auto};" in err and "Traceback" not in err
     assert main(["render", path, "-o", str(out), "-q", "--chunk-size", "12"]) == 2  # --chunk-size wins
     err = capsys.readouterr().err
-    assert "(now 12)" in err
+    assert "(now 12;" in err
     assert not out.exists()
