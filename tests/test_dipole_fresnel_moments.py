@@ -96,7 +96,13 @@ def test_finite_gradients(dtype, fdr):
     value, grad = jax.jit(jax.vmap(jax.value_and_grad(both)))(etas)
     assert value.dtype == dtype and grad.dtype == dtype
     assert np.all(np.isfinite(value)) and np.all(np.isfinite(grad)), (value, grad)
-    np.testing.assert_allclose(value[3], 1.0 if fdr == "exact" else value[3])
+    # At eta = 1 nothing reflects: exact F_dr = 0 and A = 1. The fit has no such zero;
+    # its value there is F + (1 + F)/(1 - F) with F the J01 fit evaluated in numpy.
+    if fdr == "exact":
+        np.testing.assert_allclose(value[3], 1.0, rtol=1e-6)
+    else:
+        f = -1.440 + 0.710 + 0.668 + 0.0636  # -1.440/eta^2 + 0.710/eta + 0.668 + 0.0636 eta at 1
+        np.testing.assert_allclose(value[3], f + (1 + f) / (1 - f), rtol=1e-4 if dtype == jnp.float64 else 1e-3)
 
 
 def test_gradient_matches_finite_differences():

@@ -407,6 +407,27 @@ def test_fit_api_smoke(milk12, skim_target12):
     assert "sigma_a" in res.summary() and res.as_dict()["num_steps"] == res.num_steps
 
 
+def test_fast_recovery_from_a_noise_free_target(milk12):
+    """The default run's recovery check (the configuration of the smoke test: nothing new
+    is compiled). Target: the fit's own frozen render at the truth (skim milk; same key,
+    BSSRDF sampling frozen at the start, whole milk, as the fit freezes it), so the
+    residual is exactly zero at the truth and the only error left is float32 rounding of
+    the residuals. Levenberg-Marquardt from whole milk must recover all six coefficients
+    to 1e-4 relative (measured: 4e-7, the size of the reported standard errors, which at
+    a zero residual measure that rounding), in at most 12 steps (measured 9). A wrong
+    Jacobian slows LM but a wrong residual (render) moves the minimum: both fail here."""
+    scene = render.load_scene(milk12, dtype=F32)
+    truth = scene.with_frozen_sampling().with_material("milk", sigma_a=SKIM.sigma_a, sigma_s=SKIM.sigma_s)
+    target = np.asarray(render.render(truth))
+    res = fit.fit_materials(scene, target, "milk", resample=0, max_steps=30)
+    m = res.materials["milk"]
+    print(res.summary())
+    np.testing.assert_allclose(m.sigma_a, SKIM.sigma_a, rtol=1e-4)
+    np.testing.assert_allclose(m.sigma_s, SKIM.sigma_s, rtol=1e-4)
+    assert res.success and res.num_steps <= 12, res.num_steps
+    assert res.loss_history[-1] < 1e-9 * res.loss_history[0]
+
+
 def test_masked_out_pixels_do_not_count(milk12, skim_target12):
     """With a mask, garbage outside it changes nothing: the fit equals the one on the
     clean target to the last bit (same compiled solve as the smoke test)."""

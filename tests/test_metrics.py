@@ -221,8 +221,16 @@ def test_whitted_x4_pools_to_the_provided_x8():
     x4 = read_image(DATA / "glass_sphere_whitted_x4.exr")
     x8 = read_image(DATA / "glass_sphere_whitted_x8.exr")
     np.testing.assert_allclose(block_average(x4, 2), x8, rtol=1e-5, atol=1e-8)
-    assert relative_rmse(x4, x4) == 0.0
+    # The x8 file is the x4 one pooled: their metrics at the coarse scale agree with a
+    # direct numpy evaluation of sqrt(mean((a - b)^2)) / mean(b) on a real image pair.
+    a, b = block_average(x4, 2).astype(np.float64), x8.astype(np.float64)
     assert relative_rmse(block_average(x4, 2), x8) < 1e-6
+    scaled = 1.1 * x8
+    want = np.sqrt(np.mean((scaled - b) ** 2)) / b.mean()
+    assert want == pytest.approx(0.1 * np.sqrt(np.mean(b**2)) / b.mean())
+    assert relative_rmse(scaled, x8) == pytest.approx(want, rel=1e-6)
+    assert relative_rmse(x4, 1.1 * x8.repeat(2, 0).repeat(2, 1), block=2) == pytest.approx(
+        np.sqrt(np.mean((a - 1.1 * b) ** 2)) / (1.1 * b.mean()), rel=1e-5)
 
 
 def test_data_folder_is_small_and_documented():
