@@ -115,17 +115,19 @@ def test_recovers_skim_milk_from_whole_milk(milk16):
     """Noise-free inverse crime: the target is the fit's own deterministic function at
     the truth (same key, BSSRDF sampling frozen where the fit freezes it: at its start,
     whole milk). From whole milk (sigma_s 3.6x, sigma_a 0.8-1x the truth),
-    Levenberg-Marquardt recovers all six skim milk coefficients within 1% (measured:
-    to 1e-4 or better; the render is smooth, so LM converges as on a closed form), the
-    loss falls by orders of magnitude and never rises."""
+    Levenberg-Marquardt recovers all six skim milk coefficients to 1e-4 relative (the
+    README's claim; the render is smooth, so LM converges as on a closed form, and the
+    only error left is float32 rounding of the residuals, ~1e-6 here), in at most 12
+    steps, the loss falls by orders of magnitude and never rises."""
     scene = render.load_scene(milk16, dtype=F32)
     truth = scene.with_frozen_sampling().with_material("milk", sigma_a=SKIM.sigma_a, sigma_s=SKIM.sigma_s)
     target = np.asarray(render.render(truth))
     res = fit.fit_materials(scene, target, "milk", resample=0)
     m = res.materials["milk"]
     print(res.summary())
-    np.testing.assert_allclose(m.sigma_a, SKIM.sigma_a, rtol=0.01)
-    np.testing.assert_allclose(m.sigma_s, SKIM.sigma_s, rtol=0.01)
+    np.testing.assert_allclose(m.sigma_a, SKIM.sigma_a, rtol=1e-4)
+    np.testing.assert_allclose(m.sigma_s, SKIM.sigma_s, rtol=1e-4)
+    assert res.num_steps <= 12, res.num_steps
     h = res.loss_history
     assert h[0] > 1.0 and h[-1] < 1e-6 * h[0]
     assert np.all(np.diff(h) <= 1e-6 * h[0])  # LM keeps the best point: the loss never rises
@@ -179,7 +181,9 @@ def test_recovers_marble_from_every_coefficient_off_by_2x():
     """Noise-free inverse crime on the middle sphere of marble_scales (10 mm per unit;
     36x16 px, 16 spp, 32 sss; sampling frozen at the fit's start in both the target and
     the fit): from sigma_a and sigma_s both x2 (same reduced albedo, half the diffusion
-    length: the direction the image constrains least), recover all six within 1%."""
+    length: the direction the image constrains least), recover all six to 1e-3 relative
+    (noise-free: what is left is float32 rounding along that weakly constrained
+    direction; measured about 1e-4)."""
     scene = render.load_scene(os.path.join(SCENES, "marble_scales.toml"), dtype=F32, spp=16, sss_samples=32,
                               light_samples=1).with_camera(width=36, height=16)
     p = scene.material_params("marble_mid")
@@ -190,14 +194,17 @@ def test_recovers_marble_from_every_coefficient_off_by_2x():
     res = fit.fit_materials(start, target, "marble_mid", resample=0, max_steps=60)
     m = res.materials["marble_mid"]
     print(res.summary())
-    np.testing.assert_allclose(m.sigma_a, sa, rtol=0.01)
-    np.testing.assert_allclose(m.sigma_s, ss, rtol=0.01)
+    np.testing.assert_allclose(m.sigma_a, sa, rtol=1e-3)
+    np.testing.assert_allclose(m.sigma_s, ss, rtol=1e-3)
 
 
 # Fit of the dipole to Mitsuba 3's volumetric path tracing of milk_sphere (whole milk,
 # sigma_t = sigma_a + sigma_s', isotropic), 8x8 blocks = the scene at 1/8 resolution
-# (24x24), 16 spp, 32 sss samples, seed 0, from the measured coefficients. Recorded
-# (regression guard; docs/fitting.md): fitted / measured
+# (24x24), 16 spp, 32 sss samples, seed 0, from the measured coefficients. Recorded by
+# this code (a REGRESSION GUARD, printed in the README and docs/fitting.md): fitted /
+# measured. The independent checks are the qualitative claims (far less absorption,
+# 17-49% less scattering) and that the fit does not leave more error than the measured
+# coefficients do.
 MITSUBA_RECORDED = dict(
     sigma_a=[0.0, 0.046, 0.310],
     sigma_s_prime=[0.828, 0.675, 0.506],
@@ -211,8 +218,11 @@ def test_fit_to_the_mitsuba_volumetric_reference():
     volumetric reference moves sigma_a to 0-30% of the measured value (its standard
     errors are 0.2-0.4 of the measured value: barely determined) and sigma_s' down by
     17-49%, and leaves a relative RMSE of 0.149 (0.152 at the measured coefficients; both
-    include our own noise at this setting). Tolerances: the recorded ratios +- 0.05
-    (sigma_s') and +- 0.15 (sigma_a), the RMSE + 0.005."""
+    include our own noise at this setting). Regression guard: the README's printed
+    ratios +- 0.01 (two decimals: rounding 0.005; the configuration is deterministic),
+    the RMSE + 0.001. Independent of the recorded numbers: every sigma_a ratio below 0.5
+    and every sigma_s' ratio below 0.9 (the claim), and the fitted RMSE below the RMSE at
+    the measured coefficients (the fit minimises it)."""
     ref = read_image(os.path.join(HERE, "data", "milk_sphere_volpath_x8.exr"))
     scene = render.load_scene(os.path.join(SCENES, "milk_sphere.toml"), dtype=F32, spp=16, sss_samples=32)
     scene = scene.with_camera(width=scene.camera.width // 8, height=scene.camera.height // 8)
@@ -222,9 +232,14 @@ def test_fit_to_the_mitsuba_volumetric_reference():
     print(res.summary())
     ra, rs = m.sigma_a / whole.sigma_a, m.sigma_s_prime / (whole.sigma_s * (1 - whole.g))
     print("fitted / measured: sigma_a", ra, "sigma_s'", rs, "rel RMSE", res.rel_rmse)
-    np.testing.assert_allclose(rs, MITSUBA_RECORDED["sigma_s_prime"], atol=0.05)
-    np.testing.assert_allclose(ra, MITSUBA_RECORDED["sigma_a"], atol=0.15)
-    assert res.rel_rmse[0] <= MITSUBA_RECORDED["rel_rmse"] + 0.005
+    np.testing.assert_allclose(rs, MITSUBA_RECORDED["sigma_s_prime"], atol=0.01)
+    np.testing.assert_allclose(ra, MITSUBA_RECORDED["sigma_a"], atol=0.01)
+    assert res.rel_rmse[0] <= MITSUBA_RECORDED["rel_rmse"] + 0.001
+    assert np.all(ra < 0.5) and np.all(rs < 0.9)
+    at_measured = render.render(scene)
+    from render._metrics import relative_rmse
+
+    assert res.rel_rmse[0] < relative_rmse(np.asarray(at_measured), ref)
 
 
 # --- bad input -------------------------------------------------------------------------

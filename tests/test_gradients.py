@@ -13,9 +13,10 @@ Two kinds of scene parameter behave differently under a fixed key:
   itself moves its samples and jumps (e.g. the real/virtual monopole choice), so its
   finite difference at tiny eps differs (by tens of per cent: the fixed-key render is a
   staircase whose steps have the wrong slope, compensated by rare jumps). These are
-  checked in expectation: the mean of AD over 24 keys against the mean of same-key
-  central differences at a wide eps, within 5 standard errors of the paired difference
-  plus a stated O(eps^2) allowance. With `Scene.with_frozen_sampling` (what the fitter
+  checked in two parts: per key, AD equals the derivative of the render with its
+  sampling frozen (the samples AD holds fixed), exactly; and over 24 keys the frozen
+  render's same-key difference at a wide eps has the expectation of the ordinary
+  render's, within 4 standard errors of the paired difference. With `Scene.with_frozen_sampling` (what the fitter
   uses) the samples no longer move, and the fixed-key render is smooth: then AD equals
   the same-key finite difference pixel by pixel, as for light radiance.
 
@@ -244,29 +245,43 @@ MILK_POINTS = [
 
 K_KEYS = 24
 FD_EPS = 0.2
+K_EXACT = 2  # keys on which AD is compared with the frozen render's small-step difference
+EXACT_EPS = 1e-5
 
 
 def _expected_jacobians(scene):
-    """AD and same-key central-difference Jacobians of the image sum (3 channels) w.r.t.
-    x = [log sigma_a (3), log sigma_s (3), g, ior], for K_KEYS keys: (K, 3, 8) each."""
+    """Jacobians of the image sum (3 channels) w.r.t. x = [log sigma_a (3), log sigma_s (3),
+    g, ior], each (K, 3, 8):
+
+    - `ad`: forward-mode AD (jax.jacfwd) of the ordinary render, for K_KEYS keys;
+    - `fd`: same-key central differences of the ordinary render at eps = FD_EPS (its
+      samples move with x);
+    - `fz`: the same differences of the render with its sampling frozen at x0 (samples
+      held fixed, reweighted by the profile at x), same keys and eps;
+    - `fz_small`: the frozen render's central difference at eps = EXACT_EPS, for the
+      first K_EXACT keys (the frozen render is smooth: this is its derivative)."""
     x0 = _milk_x(scene)
+    frozen = scene.with_frozen_sampling()
     is_log = np.arange(8) < 6
     chain = np.where(is_log, np.asarray(x0), 1.0)  # d sigma / d log sigma = sigma
 
     def shifted(e):  # x0 moved by e in [log sigma_a, log sigma_s, g, ior]
         return jnp.asarray(np.where(is_log, np.asarray(x0) * np.exp(e), np.asarray(x0) + e))
 
-    ad, fd = [], []
+    def central(sc, key, eps):
+        cols = [(np.asarray(_milk_sum(sc, key, shifted(eps * np.eye(8)[i])))
+                 - np.asarray(_milk_sum(sc, key, shifted(-eps * np.eye(8)[i])))) / (2 * eps) for i in range(8)]
+        return np.stack(cols, axis=1)
+
+    ad, fd, fz, fz_small = [], [], [], []
     for k in range(K_KEYS):
         key = jax.random.key(100 + k)
         ad.append(np.asarray(_milk_sum_jac(scene, key, x0)) * chain)
-        cols = []
-        for i in range(8):
-            e = FD_EPS * np.eye(8)[i]
-            cols.append((np.asarray(_milk_sum(scene, key, shifted(e))) - np.asarray(_milk_sum(scene, key, shifted(-e))))
-                        / (2 * FD_EPS))
-        fd.append(np.stack(cols, axis=1))
-    return np.array(ad), np.array(fd)
+        fd.append(central(scene, key, FD_EPS))
+        fz.append(central(frozen, key, FD_EPS))
+        if k < K_EXACT:
+            fz_small.append(central(frozen, key, EXACT_EPS))
+    return np.array(ad), np.array(fd), np.array(fz), np.array(fz_small)
 
 
 _CACHE: dict = {}
@@ -280,37 +295,51 @@ def _jacobians(name):
     return _CACHE[name]
 
 
-def _assert_expected(name, ad, fd, cols):
-    """|mean(AD - FD)| <= 5 SE(AD - FD) + 0.03 |mean FD| + 1e-3 max|mean FD| over the
-    (channel, parameter) entries in `cols`. The 3% covers the O(eps^2) truncation of the
-    central difference at eps = 0.2 (eps^2 a^2 / 6 for an image ~ exp(a x), |a| <= 2);
-    5 SE keeps false alarms rare over the 72 entries tested. eps = 0.2 rather than a tiny
-    step: under a fixed key the render is a staircase in the milk coefficients (see the
-    module docstring), each key's difference quotient is heavy-tailed, and a wide step
-    averages many of its jumps (at eps = 0.05 the 8-key mean was still dominated by the
-    few keys that caught one)."""
-    d = (ad - fd)[:, :, cols]
+def _assert_expected(name, ad, fd, fz, fz_small):
+    """The claim "AD of the fixed-key render is the derivative of the expected image",
+    split into two checks without allowances:
+
+    1. Exact, per key: AD equals the derivative of the render with its sampling frozen at
+       the current coefficients (the samples AD holds fixed), i.e. the frozen render's
+       central difference at eps = 1e-5, to 1e-5 relative + 1e-7 of the largest entry.
+       Any error of AD beyond that fails: a 10% error, a wrong sign, a missing term.
+    2. In expectation: the frozen render stays unbiased when the coefficients move, so its
+       same-key difference at eps = 0.2 has the expectation of the ordinary render's
+       (whose samples move): |mean(fz - fd)| <= 4 SE of the paired difference over
+       K = 24 keys. Both sides have the same O(eps^2) truncation in expectation, so no
+       allowance is needed. Together: E[AD] = d E[image] / dx + O(eps^2 of the
+       frozen function), the bias of the frozen estimator bounded by 4 SE.
+    The power of check 2 (the smallest bias it detects, 4 SE relative to the derivative)
+    is printed per entry; docs/testing.md lists it."""
+    scale = np.max(np.abs(fz_small))
+    k = fz_small.shape[0]
+    err = np.abs(ad[:k] - fz_small)
+    bound = 1e-5 * np.abs(fz_small) + 1e-7 * scale
+    assert np.all(err <= bound), (
+        f"{name}: AD differs from the frozen render's derivative at (key, channel, parameter) "
+        f"{np.argwhere(err > bound).tolist()}:\nAD {ad[:k]}\nfrozen FD {fz_small}")
+    d = fz - fd
     mean_d = d.mean(0)
     se = d.std(0, ddof=1) / np.sqrt(K_KEYS)
-    mean_fd = fd.mean(0)[:, cols]
-    bound = 5 * se + 0.03 * np.abs(mean_fd) + 1e-3 * np.max(np.abs(fd.mean(0)))
-    z = mean_d / se
-    assert np.all(np.abs(mean_d) <= bound), (
-        f"{name}: mean AD - FD over {K_KEYS} keys exceeds the bound at (channel, parameter) "
-        f"{np.argwhere(np.abs(mean_d) > bound).tolist()} (columns {cols}):\nAD {ad.mean(0)[:, cols]}\n"
-        f"FD {mean_fd}\nz {z}")
+    mean_fd = fd.mean(0)
+    power = 4 * se / np.maximum(np.abs(mean_fd), 1e-300)
+    print(f"{name}: smallest detectable relative bias per (channel, parameter) {MILK_PARAMS}:\n{np.round(power, 3)}")
+    assert np.all(se > 0)
+    assert np.all(np.abs(mean_d) <= 4 * se), (
+        f"{name}: the frozen render's expected difference departs from the ordinary one at (channel, "
+        f"parameter) {np.argwhere(np.abs(mean_d) > 4 * se).tolist()}:\nfrozen {fz.mean(0)}\nordinary {mean_fd}\n"
+        f"z {mean_d / se}")
 
 
 @pytest.mark.parametrize("name", [p[0] for p in MILK_POINTS])
 def test_milk_gradients_are_derivatives_of_the_expected_image(name):
-    """log sigma_a and log sigma_s (per channel), g and ior of milk: the mean over K = 24
-    keys of jvp (all 8 directions at once, jax.jacfwd) of the image sum per channel equals
-    the mean of same-key central differences at eps = 0.2 (`_assert_expected`),
-    at an ordinary point (whole milk), reduced albedo near 1 and an optically thin
-    sphere."""
-    ad, fd = _jacobians(name)
+    """log sigma_a and log sigma_s (per channel), g and ior of milk, at an ordinary point
+    (whole milk), reduced albedo near 1 and an optically thin sphere: AD (jax.jacfwd of
+    the image sum per channel) is the frozen-sample derivative exactly, and the frozen
+    render is unbiased in expectation off its freezing point (`_assert_expected`)."""
+    ad, fd, fz, fz_small = _jacobians(name)
     assert np.all(np.isfinite(ad))
-    _assert_expected(name, ad, fd, list(range(8)))
+    _assert_expected(name, ad, fd, fz, fz_small)
 
 
 @pytest.mark.parametrize("name", [p[0] for p in MILK_POINTS])

@@ -50,18 +50,24 @@ def test_cli_writes_multilayer_exr_and_pngs(tmp_path):
         assert (tmp_path / f"m_{v}.png").exists()
 
 
-def test_sharded_render_equals_unsharded():
-    """Two host devices (a subprocess, since the device count is fixed at start-up)."""
+@pytest.mark.parametrize("name", ["glass_sphere", "milk_in_glass_sphere"])
+def test_sharded_render_equals_unsharded(name):
+    """Two host devices (a subprocess, since the device count is fixed at start-up) give
+    the same image as one, bit for bit, on a glass and a translucent scene: every random
+    number is a function of the pixel and sample index, not of the device or chunk."""
     code = textwrap.dedent(f"""
         import numpy as np, jax, jax.numpy as jnp, render
         assert len(jax.devices()) == 2
-        s = render.load_scene({os.path.join(SCENES, "glass_sphere.toml")!r}, spp=2, dtype=jnp.float32)
+        s = render.load_scene({os.path.join(SCENES, name + ".toml")!r}, spp=2, sss_samples=2, light_samples=1,
+                              dtype=jnp.float32)
         s = s.with_camera(width=30, height=20)
         a = np.asarray(render.render(s, devices=1))
         b = np.asarray(render.render(s, devices=2))
-        print(float(np.abs(a - b).max()))
+        assert a.mean() > 0
+        print(int(np.sum(a != b)), float(np.abs(a - b).max()))
     """)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr
-    assert float(res.stdout.strip().splitlines()[-1]) <= 1e-6
+    differing, worst = res.stdout.strip().splitlines()[-1].split()
+    assert int(differing) == 0, f"{differing} values differ (largest difference {worst})"

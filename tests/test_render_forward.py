@@ -157,3 +157,46 @@ def test_stratified_and_cmj_beat_independent_sampling():
         assert abs(relative_mean_error(img, ref)) < 0.01, sampler
         errs[sampler] = relative_rmse(img, ref)
     assert errs["cmj"] < errs["independent"] and errs["stratified"] < errs["independent"], errs
+
+
+def test_point_light_on_a_diffuse_plane_by_hand():
+    """A Lambertian floor (albedo 0.6) under a point light of intensity 5 W/sr at (1, 2, 0),
+    its point at the origin seen straight down through one pixel 1e-5 degrees wide:
+    L = albedo / pi * I cos / d^2 with d^2 = 5, cos = 2 / sqrt(5). Tolerance 1e-6: the
+    pixel's footprint (1.7e-6 units at distance 10) moves d^2 by < 1e-6 relative. An
+    opaque sphere put between the light and the floor (off the camera ray) leaves it
+    black: shadow rays are blocked by spheres, as by every shape."""
+    def scene(blocker):
+        shapes = [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"}]
+        if blocker:
+            shapes.append({"type": "sphere", "center": [0.5, 1.0, 0], "radius": 0.2, "material": "floor"})
+        return render.scene_from_dict({
+            "camera": {"eye": [0, 10, 0.0], "look_at": [0, 0, 0], "up": [0, 0, -1], "fov": 1e-5, "width": 1,
+                       "height": 1},
+            "lights": [{"type": "point", "position": [1.0, 2.0, 0], "intensity": 5.0}],
+            "materials": {"floor": {"type": "diffuse", "albedo": 0.6}},
+            "shapes": shapes,
+        }, spp=1, dtype=jnp.float64)
+
+    lit = np.asarray(render.render(scene(False)))[0, 0]
+    d2 = 1.0**2 + 2.0**2
+    cos = 2.0 / np.sqrt(d2)
+    np.testing.assert_allclose(lit, 0.6 / np.pi * 5.0 * cos / d2, rtol=1e-6)
+    assert np.all(np.asarray(render.render(scene(True)))[0, 0] == 0)
+
+
+def test_sphere_light_on_a_diffuse_plane_by_hand():
+    """A sphere light (radius 0.1, radiance 3) at height 2 above a Lambertian floor
+    (albedo 0.6) seen straight down: the irradiance of a uniform sphere seen from a point
+    on its axis is E = pi L sin^2(alpha), sin(alpha) = r / d, so L_out = albedo L (r/d)^2.
+    The cone sampler's estimate varies only with the cosine inside the cone (at most
+    1 - cos(alpha) = 1.3e-3): tolerance 1.3e-3."""
+    scene = render.scene_from_dict({
+        "camera": {"eye": [0.3, 10, 0.0], "look_at": [0, 0, 0], "up": [0, 0, -1], "fov": 1e-5, "width": 1,
+                   "height": 1},
+        "lights": [{"type": "sphere", "center": [0, 2.0, 0], "radius": 0.1, "radiance": 3.0}],
+        "materials": {"floor": {"type": "diffuse", "albedo": 0.6}},
+        "shapes": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"}],
+    }, spp=4, light_samples=16, dtype=jnp.float64)
+    img = np.asarray(render.render(scene))[0, 0]
+    np.testing.assert_allclose(img, 0.6 * 3.0 * (0.1 / 2.0) ** 2, rtol=1.3e-3)

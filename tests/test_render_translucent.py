@@ -2,8 +2,10 @@
 Mitsuba's volumetric path tracer."""
 
 import os
+import re
 import tomllib
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -11,7 +13,8 @@ import pytest
 import dipole
 import render
 from render._image_io import read_image
-from render._metrics import relative_mean_error, relative_rmse
+
+from _model_error import DIPOLE_VS_VOLPATH, PRINTED_TO, ModelError
 
 HERE = os.path.dirname(__file__)
 SCENES = os.path.join(HERE, "..", "examples", "scenes")
@@ -29,19 +32,26 @@ def slab(**milk):
     }
 
 
-def test_slab_matches_closed_form_total_diffuse_reflectance():
+@pytest.mark.parametrize("seed", [0, 1])
+def test_slab_matches_closed_form_total_diffuse_reflectance(seed):
     """L = F_t(cos_o) F_t(1) E R_d,trunc / pi on a semi-infinite slab at normal incidence
     (J01 eq. 5 with S_d = F_t R_d F_t / pi; R_d,trunc is the profile's integral up to the
-    sampling radius, >= 0.999 of the closed-form total)."""
+    sampling radius, >= 0.999 of the closed-form total), at two seeds. Bound: 4 standard
+    errors of the image mean (pixels are independent: the SE is their spread / sqrt(64),
+    about 0.6% per channel here: on a plane only the probe rays along the normal find the
+    surface, so each probe weighs 0 or 2 R_d) plus 1e-3 for F_t(cos_o) ~ F_t(1) (view rays
+    within 2 degrees of the normal: 1e-5) and float32 accumulation."""
     scene = render.scene_from_dict(slab(), spp=16, sss_samples=64, dtype=F32)
-    img = np.asarray(render.render(scene), np.float64)
+    img = np.asarray(render.render(scene, jax.random.key(seed)), np.float64)
     p = dipole.presets["skimmilk"]
     rd = np.asarray(dipole.truncated_diffuse_reflectance(p.sigma_a, p.sigma_s, p.g, 1.3))
     ft1 = float(dipole.fresnel_transmittance(1.0, 1.3))
-    # view rays are within 2 degrees of the normal: F_t(cos_o) ~ F_t(1) to 1e-5
     expected = ft1 * ft1 * 2.0 * rd / np.pi
-    mean = img.reshape(-1, 3).mean(0)
-    np.testing.assert_allclose(mean, expected, rtol=0.01)
+    px = img.reshape(-1, 3)
+    mean = px.mean(0)
+    se = px.std(0, ddof=1) / np.sqrt(px.shape[0])
+    assert np.all(se < 0.01 * expected)  # the bound below is tight enough to see a 5% error
+    assert np.all(np.abs(mean - expected) <= 4 * se + 1e-3 * expected), (mean / expected - 1, se / expected)
     closed = np.asarray(dipole.total_diffuse_reflectance(p.sigma_a, p.sigma_s, p.g, 1.3))
     assert np.all(rd <= closed) and np.all(rd >= 0.999 * closed)
 
@@ -95,32 +105,96 @@ def _reduced(name, k, **over):
     return scene.with_camera(width=scene.camera.width // k, height=scene.camera.height // k)
 
 
-# Relative RMSE and mean error of the dipole (diffusion + single scattering) against
-# Mitsuba 3's volumetric path tracer on 8x8 blocks (rendered here at 1/8 resolution,
-# 64 spp, 16 sss samples, seed 0: a deterministic configuration, so these are exact
-# regression values; they include our own Monte Carlo noise at this setting). The
-# model's error at convergence is in the README ("Accuracy"; benchmarks/accuracy.py).
+# The dipole (diffusion + single scattering) against Mitsuba 3's volumetric path tracer on
+# 8x8 blocks (our render at 1/8 resolution, whose pixels are 8x8 block averages), checked
+# against the documented model error (tests/_model_error.py, the README's accuracy table)
+# with a bound from the noise of both renders, so that it holds for any seed.
 VOLPATH = {
-    # name: (reference file, recorded rel. RMSE, recorded mean error)
-    "milk_sphere": ("milk_sphere_volpath_x8.exr", 0.0890, -0.0152),
-    "skim_vs_whole": ("skim_vs_whole_volpath_x8.exr", 0.1024, -0.0260),
-    "marble_scales": ("marble_scales_volpath_x8.exr", 0.1948, -0.0528),
-    "milk_in_glass_sphere": ("milk_in_glass_sphere_volpath_x8.exr", 0.2561, +0.0474),
-    "glass_of_milk": ("glass_of_milk_volpath_half_x4.exr", 0.1770, -0.1150),
+    # name: (reference file, its notes, the block size of the render the file's pixels are)
+    "milk_sphere": ("milk_sphere_volpath_x8.exr", "milk_sphere_volpath", 8),
+    "skim_vs_whole": ("skim_vs_whole_volpath_x8.exr", "skim_vs_whole_volpath", 8),
+    "marble_scales": ("marble_scales_volpath_x8.exr", "marble_scales_volpath", 8),
+    "milk_in_glass_sphere": ("milk_in_glass_sphere_volpath_x8.exr", "milk_in_glass_sphere_volpath", 8),
+    "glass_of_milk": ("glass_of_milk_volpath_half_x4.exr", "glass_of_milk_volpath_half", 4),
 }
 SLOW = {"glass_of_milk"}
+VOLPATH_SPP, VOLPATH_SSS = 64, 16  # per render; two renders (independent keys) per test
+K_SE = 4.0  # standard errors: a false alarm is rarer than 1 in 10^4 per check
 
 
+def _reference_noise(notes: str, block: int) -> float:
+    """The reference's relative noise per pixel of the pooled file (its notes: RMSE of
+    two independent halves of the samples, scaled to the whole render, per block)."""
+    with open(os.path.join(HERE, "data", notes + ".noise.txt")) as f:
+        m = re.search(rf"block{block}x{block}: rmse \S+ relative_to_mean ([\d.]+)%", f.read())
+    return float(m.group(1)) / 100
+
+
+def volpath_statistics(img_a, img_b, ref, ref_noise):
+    """Mean error and squared RMSE of the average c of two independent renders a, b
+    against the reference r, with the noise of both sides.
+
+    Returns a dict of relative quantities (divided by mean(r)):
+
+    - `mean_error` and its standard errors `se_ours` (from the per-pixel half difference
+      (a - b)/2, which has the variance of c's noise and mean zero) and `se_ref` (the
+      reference's noise per pixel from its notes / sqrt(pixels)), treating a pixel's three
+      channels as fully correlated;
+    - `rmse2` = mean((c - r)^2) and `var_ours` = mean(((a - b)/2)^2), the part of it that
+      is our noise; `excess` = rmse2 - var_ours estimates model^2 + the reference's noise^2
+      (our noise removed), `se_excess` its standard error from the per-pixel spread."""
+    a, b, r = (np.asarray(x, np.float64) for x in (img_a, img_b, ref))
+    m = r.mean()
+    c = 0.5 * (a + b)
+    half = 0.5 * (a - b) / m
+    npix = half.shape[0] * half.shape[1]
+    e2 = (((c - r) / m) ** 2).mean(-1).ravel()  # per pixel
+    h2 = (half**2).mean(-1).ravel()
+    return dict(mean_error=float((c.mean() - m) / m), se_ours=float(np.sqrt(np.sum(np.mean(half, -1) ** 2)) / npix),
+                se_ref=float(ref_noise / np.sqrt(npix)), rmse2=float(e2.mean()), var_ours=float(h2.mean()),
+                excess=float((e2 - h2).mean()), se_excess=float((e2 - h2).std(ddof=1) / np.sqrt(npix)))
+
+
+def assert_within_model_error(st, doc: ModelError, name: str):
+    """Mean error: |ours - documented| <= K_SE sqrt(2 se_ours^2 + se_ref^2) + rounding.
+    Our noise enters twice, this measurement's and the documented one's (taken with at
+    least as many samples, so with at most our variance); the reference's noise is common
+    to both (same file) and is counted once, to be safe.
+
+    RMSE: the documented rmse_doc^2 = model^2 + ref_noise^2 + var_doc, where var_doc is
+    our noise at the documented setting, 0 <= var_doc <= var_ours. Our `excess` estimates
+    model^2 + ref_noise^2, so it lies in [rmse_doc^2 - var_ours, rmse_doc^2], each end
+    widened by K_SE standard errors and the documented value's rounding."""
+    me = st["mean_error"]
+    se = np.sqrt(2 * st["se_ours"] ** 2 + st["se_ref"] ** 2)
+    bound = K_SE * se + PRINTED_TO
+    assert abs(me - doc.mean_error) <= bound, (
+        f"{name}: mean error {me:+.4f} vs documented {doc.mean_error:+.4f} (model error table, "
+        f"tests/_model_error.py): |diff| {abs(me - doc.mean_error):.4f} > bound {bound:.4f} "
+        f"({K_SE:g} SE = {K_SE * se:.4f})")
+    slack = K_SE * st["se_excess"]
+    hi = (doc.rel_rmse + PRINTED_TO) ** 2 + slack
+    lo = (doc.rel_rmse - PRINTED_TO) ** 2 - st["var_ours"] - slack
+    assert lo <= st["excess"] <= hi, (
+        f"{name}: relative RMSE {np.sqrt(st['rmse2']):.4f}, our noise {np.sqrt(st['var_ours']):.4f}: the "
+        f"model + reference part {st['excess']:.5f} is outside [{lo:.5f}, {hi:.5f}] (documented RMSE "
+        f"{doc.rel_rmse:.4f})")
+
+
+@pytest.mark.parametrize("seed", [0, 2])
 @pytest.mark.parametrize(
     "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in sorted(VOLPATH)]
 )
-def test_dipole_against_volumetric_reference(name):
-    ref_file, rmse_rec, bias_rec = VOLPATH[name]
+def test_dipole_against_volumetric_reference(name, seed):
+    """Two renders with independent keys (seed, seed + 1) at 64 spp and 16 sss samples
+    each, averaged, against the reference: the mean error and the relative RMSE agree
+    with the documented model error within the noise of both sides
+    (`assert_within_model_error`)."""
+    ref_file, notes, block = VOLPATH[name]
     ref = read_image(os.path.join(HERE, "data", ref_file))
-    scene = _reduced(name, 8, spp=64, sss_samples=16)
-    img = np.asarray(render.render(scene))
-    rmse = relative_rmse(img, ref)
-    bias = relative_mean_error(img, ref)
-    print(f"{name}: rel. RMSE {rmse:.4f}, mean error {bias:+.4f}")
-    assert rmse < rmse_rec + 0.01
-    assert abs(bias - bias_rec) < 0.01
+    scene = _reduced(name, 8, spp=VOLPATH_SPP, sss_samples=VOLPATH_SSS)
+    a = np.asarray(render.render(scene, jax.random.key(seed)))
+    b = np.asarray(render.render(scene, jax.random.key(seed + 1)))
+    st = volpath_statistics(a, b, ref, _reference_noise(notes, block))
+    print(name, seed, {k: round(v, 5) for k, v in st.items()})
+    assert_within_model_error(st, DIPOLE_VS_VOLPATH[name], name)

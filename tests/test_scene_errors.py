@@ -366,3 +366,40 @@ def test_checker_size_must_fit_the_dtype():
     with pytest.raises(render.SceneError, match=r"<dict>: \[materials.f\] checker.size = 1e-70 rounds to 0 in float32"):
         render.scene_from_dict(data, dtype=jnp.float32)
     assert render.scene_from_dict(data, dtype=jnp.float64).diffuse.checker_size[0] == 1e-70
+
+
+def _console_script(name: str) -> str:
+    """The installed console script beside this interpreter (the venv's bin/), else on PATH."""
+    import shutil
+    import sys
+
+    beside = pathlib.Path(sys.executable).parent / name
+    found = str(beside) if beside.is_file() else shutil.which(name)
+    if found is None:
+        pytest.fail(f"the console script {name!r} is not installed (pip install -e .)")
+    return found
+
+
+CLI_CASES = ["syntax", "unknown-key", "negative-radius", "unknown-material", "g-one", "spp-zero"]
+
+
+@pytest.mark.parametrize("case", CLI_CASES)
+def test_bad_scene_file_through_the_command_line(tmp_path, case):
+    """`glassmilk render BAD.toml -o out.png` as a user runs it (the console script, a
+    subprocess): exit status 2, exactly one line on stderr naming the file and what was
+    expected, nothing on stdout, and no output file (nor a temporary one) written."""
+    import subprocess
+
+    _, old, new, fragments = next(c for c in CASES if c[0] == case)
+    path = tmp_path / "bad.toml"
+    path.write_text(BASE.replace(old, new, 1))
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    res = subprocess.run([_console_script("glassmilk"), "render", str(path), "-o", str(out_dir / "out.png"), "-q"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2, (res.returncode, res.stderr)
+    lines = res.stderr.strip("\n").split("\n")
+    assert len(lines) == 1, res.stderr
+    assert "bad.toml" in lines[0] and all(f in lines[0] for f in fragments), lines[0]
+    assert "Traceback" not in res.stderr and res.stdout == ""
+    assert list(out_dir.iterdir()) == []

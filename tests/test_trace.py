@@ -172,7 +172,39 @@ def test_cli_bad_input_exits_2(capsys, argv, message):
     assert "Traceback" not in err
 
 
-def test_cli_sample_follows_the_renderers_jitter(capsys):
-    rc = main(["trace", GLASS_OF_MILK, "--pixel", "120", "160", "--sample", "3", "--seed", "7"])
-    assert rc == 0
-    assert "pixel (120, 160) sample 3" in capsys.readouterr().out
+def test_cli_sample_follows_the_renderers_jitter(capsys, monkeypatch):
+    """`--sample 3 --seed 7` traces the renderer's own camera ray number 3 of the pixel:
+    the direction handed to the tracer is the one the renderer builds from its jitter
+    (`pixel_jitter`, `camera_ray`, the seed's key), not the pixel centre's, and another
+    seed gives another ray."""
+    import jax
+    import jax.numpy as jnp
+
+    from render._camera import camera_ray
+    from render._integrator import pixel_jitter
+    from render._sampling import seed_from_key
+
+    seen = []
+    real = _trace.trace_ray
+    monkeypatch.setattr(_trace, "trace_ray", lambda scene, o, d, **kw: seen.append((o, d)) or real(scene, o, d, **kw))
+
+    def expected(seed):
+        scene = render.load_scene(GLASS_OF_MILK, seed=seed)
+        cam, dt = scene.camera, scene.dtype
+        jx, jy = pixel_jitter(scene, seed_from_key(jax.random.key(seed)), jnp.uint32(160 * cam.width + 120),
+                              jnp.uint32(3))
+        d = np.asarray(camera_ray(cam, jnp.asarray(160, dt), jnp.asarray(120, dt), jx, jy), np.float64)
+        return d / np.linalg.norm(d), (float(jx), float(jy))
+
+    for seed in (7, 8):
+        rc = main(["trace", GLASS_OF_MILK, "--pixel", "120", "160", "--sample", "3", "--seed", str(seed)])
+        assert rc == 0
+        assert "pixel (120, 160) sample 3" in capsys.readouterr().out
+    d7, d8 = (np.asarray(d, np.float64) / np.linalg.norm(d) for _, d in seen)
+    (e7, j7), (e8, _) = expected(7), expected(8)
+    assert j7 != (0.5, 0.5)
+    np.testing.assert_allclose(d7, e7, atol=1e-6)
+    np.testing.assert_allclose(d8, e8, atol=1e-6)
+    centre = np.asarray(_trace.camera_sample_ray(render.load_scene(GLASS_OF_MILK), 120, 160)[1], np.float64)
+    assert np.abs(d7 - centre / np.linalg.norm(centre)).max() > 1e-5  # jittered: not the centre ray
+    assert np.abs(d7 - d8).max() > 1e-5  # the seed is followed
