@@ -181,18 +181,22 @@ def assert_within_model_error(st, doc: ModelError, name: str):
         f"{doc.rel_rmse:.4f})")
 
 
-@pytest.mark.parametrize("seed", [0, 2])
-@pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in sorted(VOLPATH)]
-)
+# glass_of_milk (slow) costs ~12x milk_sphere per render: one pair of keys at 32 spp
+# each keeps it to about 3 minutes of CI's 2 cores; the others run two pairs.
+VOLPATH_CASES = [pytest.param("glass_of_milk", 0, marks=pytest.mark.slow)] + [
+    (n, seed) for n in sorted(VOLPATH) if n not in SLOW for seed in (0, 2)]
+
+
+@pytest.mark.parametrize("name, seed", VOLPATH_CASES)
 def test_dipole_against_volumetric_reference(name, seed):
-    """Two renders with independent keys (seed, seed + 1) at 64 spp and 16 sss samples
-    each, averaged, against the reference: the mean error and the relative RMSE agree
+    """Two renders with independent keys (seed, seed + 1) at 64 spp (glass_of_milk: 32)
+    and 16 sss samples each, averaged, against the reference: the mean error and the relative RMSE agree
     with the documented model error within the noise of both sides
     (`assert_within_model_error`)."""
     ref_file, notes, block = VOLPATH[name]
     ref = read_image(os.path.join(HERE, "data", ref_file))
-    scene = _reduced(name, 8, spp=VOLPATH_SPP, sss_samples=VOLPATH_SSS)
+    spp = VOLPATH_SPP // 2 if name in SLOW else VOLPATH_SPP
+    scene = _reduced(name, 8, spp=spp, sss_samples=VOLPATH_SSS)
     a = np.asarray(render.render(scene, jax.random.key(seed)))
     b = np.asarray(render.render(scene, jax.random.key(seed + 1)))
     st = volpath_statistics(a, b, ref, _reference_noise(notes, block))
