@@ -54,6 +54,7 @@ TSI = "tests/test_dipole_single.py"
 TR = "tests/test_render_translucent.py"
 TRF = "tests/test_render_forward.py"
 TX = "tests/test_extremes.py"
+TT = "tests/test_trace.py"
 
 MUTANTS: tuple[Mutant, ...] = (
     Mutant("fresnel_rs_sign", F, "r_s = (c - eta_seen * cos_t)", "r_s = (c + eta_seen * cos_t)",
@@ -69,11 +70,11 @@ MUTANTS: tuple[Mutant, ...] = (
            "light leaving the medium sees eta instead of 1/eta"),
     Mutant("integrator_eta_inverted", I, "R, cos_t, _ = dipole.fresnel_dielectric(jnp.abs(cos_dn), n2 / n1)",
            "R, cos_t, _ = dipole.fresnel_dielectric(jnp.abs(cos_dn), n1 / n2)",
-           (f"{TRF}::test_white_furnace_tree_is_exact",),
+           (f"{TT}::test_tir_beyond_the_critical_angle",),
            "eta inverted at the camera path's dielectric interface"),
     Mutant("refraction_direction_sign", I, "return normalize(eta_rel * d + (eta_rel * cos_i - cos_t) * n_facing)",
            "return normalize(eta_rel * d + (eta_rel * cos_i + cos_t) * n_facing)",
-           (f"{TRF}::test_glass_sphere_matches_mitsuba_reference",), "refracted direction (Snell) wrong"),
+           (f"{TT}::test_glass_sphere_centre_pixel",), "refracted direction (Snell) wrong"),
     Mutant("beer_lambert_factor_2", I, "thr = st.thr * jnp.exp(-ext * t)", "thr = st.thr * jnp.exp(-2 * ext * t)",
            (f"{TX}::test_sphere_light_seen_through_an_absorbing_medium",),
            "Beer-Lambert absorption doubled along camera paths"),
@@ -118,7 +119,7 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("single_refraction_jacobian_dropped", B,
            "f = f * jnp.where(cos_ti > 0, cos_i / jnp.where(cos_ti > 0, cos_ti, 1.0), 0.0) / (eta * eta)",
            "f = f / (eta * eta)",
-           (f"{TR}::test_dipole_against_volumetric_reference",),
+           (f"{TR}::test_dipole_against_volumetric_reference[milk_sphere-0]",),
            "single scattering without the radiance Jacobian of refraction"),
     Mutant("diffusion_exit_fresnel_dropped", B, "return ft_o / jnp.pi * jnp.mean(est, axis=0)",
            "return 1 / jnp.pi * jnp.mean(est, axis=0)",

@@ -187,12 +187,13 @@ def test_point_light_on_a_diffuse_plane_by_hand():
 
 def test_sphere_light_on_a_diffuse_plane_by_hand():
     """A sphere light (radius 0.1, radiance 3) at height 2 above a Lambertian floor
-    (albedo 0.6) seen straight down: the irradiance of a uniform sphere seen from a point
+    (albedo 0.6), its point below the light's centre seen from the side (the camera ray
+    passes 0.2 beside the light): the irradiance of a uniform sphere seen from a point
     on its axis is E = pi L sin^2(alpha), sin(alpha) = r / d, so L_out = albedo L (r/d)^2.
     The cone sampler's estimate varies only with the cosine inside the cone (at most
     1 - cos(alpha) = 1.3e-3): tolerance 1.3e-3."""
     scene = render.scene_from_dict({
-        "camera": {"eye": [0.3, 10, 0.0], "look_at": [0, 0, 0], "up": [0, 0, -1], "fov": 1e-5, "width": 1,
+        "camera": {"eye": [1.0, 10, 0.0], "look_at": [0, 0, 0], "up": [0, 0, -1], "fov": 1e-5, "width": 1,
                    "height": 1},
         "lights": [{"type": "sphere", "center": [0, 2.0, 0], "radius": 0.1, "radiance": 3.0}],
         "materials": {"floor": {"type": "diffuse", "albedo": 0.6}},
