@@ -123,7 +123,7 @@ MUTANTS: tuple[Mutant, ...] = (
            "single scattering without the radiance Jacobian of refraction"),
     Mutant("diffusion_exit_fresnel_dropped", B, "return ft_o / jnp.pi * jnp.mean(est, axis=0)",
            "return 1 / jnp.pi * jnp.mean(est, axis=0)",
-           (f"{TR}::test_slab_matches_closed_form_total_diffuse_reflectance",),
+           (f"{TR}::test_slab_matches_closed_form_total_diffuse_reflectance[0-70.0]",),
            "the BSSRDF's exit Fresnel transmittance F_t(x_o) dropped"),
     Mutant("diffusion_eta_inverted", B, "    eta = ior / n_out\n    cos_o = jnp.clip(dot(ev.wo, ev.n), 0, 1)\n    ft_o",
            "    eta = n_out / ior\n    cos_o = jnp.clip(dot(ev.wo, ev.n), 0, 1)\n    ft_o",

@@ -32,26 +32,33 @@ def slab(**milk):
     }
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_slab_matches_closed_form_total_diffuse_reflectance(seed):
-    """L = F_t(cos_o) F_t(1) E R_d,trunc / pi on a semi-infinite slab at normal incidence
-    (J01 eq. 5 with S_d = F_t R_d F_t / pi; R_d,trunc is the profile's integral up to the
-    sampling radius, >= 0.999 of the closed-form total), at two seeds. Bound: 4 standard
-    errors of the image mean (pixels are independent: the SE is their spread / sqrt(64),
-    about 0.6% per channel here: on a plane only the probe rays along the normal find the
-    surface, so each probe weighs 0 or 2 R_d) plus 1e-3 for F_t(cos_o) ~ F_t(1) (view rays
-    within 2 degrees of the normal: 1e-5) and float32 accumulation."""
-    scene = render.scene_from_dict(slab(), spp=16, sss_samples=64, dtype=F32)
+@pytest.mark.parametrize("seed, view_deg", [(0, 0.0), (1, 0.0), (0, 70.0)])
+def test_slab_matches_closed_form_total_diffuse_reflectance(seed, view_deg):
+    """L = F_t(cos_o) F_t(1) E R_d,trunc / pi on a semi-infinite slab lit at normal
+    incidence (J01 eq. 5 with S_d = F_t R_d F_t / pi; R_d,trunc is the profile's integral
+    up to the sampling radius, >= 0.999 of the closed-form total), seen along the normal
+    at two seeds and at 70 degrees from it (where F_t(cos_o) = 0.88: the exit Fresnel
+    term is visible). Bound: 4 standard errors of the image mean (pixels are independent:
+    the SE is their spread / sqrt(64), about 0.6% per channel here: on a plane only the
+    probe rays along the normal find the surface, so each probe weighs 0 or 2 R_d; 1.3% at
+    70 degrees, where the path also reflects with probability F_r = 0.12) plus
+    2e-3 for F_t(cos_o) taken at the central view ray (the 1 degree field of view moves
+    it by +-1.5% across the image, linearly to 1e-4) and float32 accumulation."""
+    data = slab()
+    t = np.radians(view_deg)
+    data["camera"].update(eye=[0, 50 * float(np.cos(t)), 50 * float(np.sin(t))], fov=1.0)
+    scene = render.scene_from_dict(data, spp=16, sss_samples=64, dtype=F32)
     img = np.asarray(render.render(scene, jax.random.key(seed)), np.float64)
     p = dipole.presets["skimmilk"]
     rd = np.asarray(dipole.truncated_diffuse_reflectance(p.sigma_a, p.sigma_s, p.g, 1.3))
     ft1 = float(dipole.fresnel_transmittance(1.0, 1.3))
-    expected = ft1 * ft1 * 2.0 * rd / np.pi
+    ft_o = float(dipole.fresnel_transmittance(float(np.cos(t)), 1.3))
+    expected = ft_o * ft1 * 2.0 * rd / np.pi
     px = img.reshape(-1, 3)
     mean = px.mean(0)
     se = px.std(0, ddof=1) / np.sqrt(px.shape[0])
-    assert np.all(se < 0.01 * expected)  # the bound below is tight enough to see a 5% error
-    assert np.all(np.abs(mean - expected) <= 4 * se + 1e-3 * expected), (mean / expected - 1, se / expected)
+    assert np.all(4 * se + 2e-3 * expected < 0.06 * expected)  # the bound sees a 6% error (measured: 2.6%; 5.4% at 70 deg)
+    assert np.all(np.abs(mean - expected) <= 4 * se + 2e-3 * expected), (mean / expected - 1, se / expected)
     closed = np.asarray(dipole.total_diffuse_reflectance(p.sigma_a, p.sigma_s, p.g, 1.3))
     assert np.all(rd <= closed) and np.all(rd >= 0.999 * closed)
 
