@@ -45,3 +45,14 @@ from ._single import (
     scatter_distance_pdf as scatter_distance_pdf,
     single_scattering as single_scattering,
 )
+from ._medium import (
+    free_flight_pass_probability as free_flight_pass_probability,
+    free_flight_pdf as free_flight_pdf,
+    pass_weight as pass_weight,
+    phase_pdf as phase_pdf,
+    phase_weight as phase_weight,
+    sample_channel as sample_channel,
+    sample_free_flight as sample_free_flight,
+    sample_phase_cosine as sample_phase_cosine,
+    scatter_weight as scatter_weight,
+)
