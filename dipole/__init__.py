@@ -46,6 +46,8 @@ from ._single import (
     single_scattering as single_scattering,
 )
 from ._medium import (
+    balance_step as balance_step,
+    channel_densities as channel_densities,
     free_flight_pass_probability as free_flight_pass_probability,
     free_flight_pdf as free_flight_pdf,
     pass_weight as pass_weight,

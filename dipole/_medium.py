@@ -13,6 +13,13 @@ so the per-channel weights sigma_s e^(-sigma_t t) / p_scatter and e^(-sigma_t t)
 stay bounded by 3 sigma_s / sigma_t and 3 (never the exponential ratios that single-channel
 sampling gives). The same scheme samples the phase function when g differs per channel.
 
+Over a whole walk the channel is chosen once and the balance heuristic is taken over the
+densities of the whole sub-path (Mitsuba's ``volpathmis``): the weight f / mean_k P_k,
+with P_k the product of channel k's densities of every flight and direction, stays
+bounded by 3 times the channel's albedo product, where a product of per-event weights
+(each bounded) is not. `balance_step` carries the ratios P_k / mean P from event to
+event, so nothing underflows.
+
 Units: coefficients per unit length, distances in the same unit (the renderer passes
 coefficients per scene unit). Every function is for one sample; lift with `jax.vmap`.
 The sampling side (which distance, which direction) never needs a gradient: pass
@@ -132,3 +139,29 @@ def phase_weight(
     direction drawn with `g_sampling` (1 when g is grey and equal to the sampling g)."""
     cos_theta, g, g_sampling = as_float(cos_theta, g, g_sampling)
     return henyey_greenstein(cos_theta, g) / phase_pdf(cos_theta, g_sampling)
+
+
+def channel_densities(
+    t: Float[ArrayLike, ""], sigma_t: Float[ArrayLike, "3"], scattered: Float[ArrayLike, ""]
+) -> Float[Array, "3"]:
+    """Per channel k the density of a flight drawn with sigma_t[k]: sigma_t[k] e^(-sigma_t[k] t)
+    for a flight that ends in a scattering event at t (`scattered` true), e^(-sigma_t[k] t)
+    (the probability of passing t) for one that reaches a boundary at t."""
+    t, sigma_t = as_float(t, sigma_t)
+    e = jnp.exp(-sigma_t * t)
+    return jnp.where(scattered, sigma_t * e, e)
+
+
+def balance_step(ratios: Float[ArrayLike, "3"], densities: Float[ArrayLike, "3"]):
+    """One event of the path-level balance heuristic.
+
+    With ratios r_k = P_k / mean_j P_j of the sub-path so far (mean 1; ones at the start)
+    and the event's per-channel densities p_k (flight times direction), returns
+    (mean_k r_k p_k, the new ratios r_k p_k / mean_j r_j p_j). The path weight is updated
+    as thr <- thr f / mean_k r_k p_k, f the event's per-channel integrand, which keeps
+    thr = f_path / mean_k P_k. A zero denominator returns itself and the old ratios."""
+    ratios, densities = as_float(ratios, densities)
+    rp = ratios * densities
+    m = jnp.mean(rp)
+    ok = m > 0
+    return m, jnp.where(ok, rp / jnp.where(ok, m, 1.0), ratios)

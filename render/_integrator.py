@@ -117,12 +117,13 @@ def _empty_event(scene: Scene) -> Event:
                  jnp.asarray(-1, jnp.int32), jnp.zeros(3, dt), jnp.zeros((M,), bool))
 
 
-def interact(scene: Scene, table: _media.MediaTable, st: Path) -> Interaction:
-    """Intersect the path's ray and apply the surface it meets (no randomness here)."""
+def interact(scene: Scene, table: _media.MediaTable, st: Path, hit=None) -> Interaction:
+    """Intersect the path's ray (or take its `hit`) and apply the surface it meets (no
+    randomness here)."""
     lay = layout(scene.structure)
     S = lay.n_slots
     max_depth = scene.settings.max_depth
-    hit = nearest_hit(scene, st.o, st.d, st.last, st.inward)
+    hit = nearest_hit(scene, st.o, st.d, st.last, st.inward) if hit is None else hit
     miss = hit.slot < 0
     is_light = hit.slot >= S
     L = st.L
@@ -156,6 +157,13 @@ def interact(scene: Scene, table: _media.MediaTable, st: Path) -> Interaction:
     passthrough = surf & (med >= 0) & ~iface
     is_diel = surf & ~passthrough & ((mtype == 2) | ((mtype == 3) & ~entering))
     is_tr = surf & ~passthrough & (mtype == 3) & entering
+    if scene.structure.has_model("random_walk"):
+        from ._random_walk import random_walk_slots
+
+        # a random-walk medium's boundary is a smooth dielectric from both sides
+        rw = lookup(random_walk_slots(scene.structure), s, False)
+        is_diel = is_diel | (is_tr & rw)
+        is_tr = is_tr & ~rw
     is_mirror = surf & (mtype == 1)
     is_diff = surf & (mtype == 0)
 
@@ -215,13 +223,19 @@ def trace_random(scene: Scene, table: _media.MediaTable, paths: Path, seed, pids
     R = pids.shape[0]
     evs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (R, *x.shape)), _empty_event(scene))
     one = jax.vmap(lambda st, ev, pid, b: _random_step(scene, table, st, ev, seed, pid, b), in_axes=(0, 0, 0, None))
+    carry = (paths, evs)
+    if scene.structure.has_model("random_walk"):  # the walk through media, then the step
+        from . import _random_walk
+
+        carry = (paths, evs, _random_walk.empty_stats(scene, R))
+        one = jax.vmap(lambda st, ev, ws, pid, b: _random_walk.step(scene, table, st, ev, ws, seed, pid, b, _random_step),
+                       in_axes=(0, 0, 0, 0, None))
 
     def step(carry, b):
-        st, ev = carry
-        return jax.lax.cond(jnp.any(st.alive), lambda c: one(*c, pids, b), lambda c: c, (st, ev)), None
+        return jax.lax.cond(jnp.any(carry[0].alive), lambda c: one(*c, pids, b), lambda c: c, carry), None
 
-    (st, ev), _ = jax.lax.scan(step, (paths, evs), jnp.arange(n_steps(scene)))
-    return st.L, ev
+    carry, _ = jax.lax.scan(step, carry, jnp.arange(n_steps(scene)))
+    return carry[0].L, carry[1], (carry[2] if len(carry) > 2 else None)
 
 
 def trace_tree(scene: Scene, table: _media.MediaTable, path: Path):
@@ -301,7 +315,7 @@ def shade(scene: Scene, table, ev: Event, seed, pid) -> dict:
         f = jax.vmap(lambda e, q: shade_diffuse(scene, e, seed, q))
         Ld = jax.lax.cond(jnp.any(on), lambda: f(ev, pid), lambda: z)
         out["diffuse"] = jnp.where(on[:, None], ev.w * Ld, 0.0)
-    if scene.structure.has("translucent"):
+    if scene.structure.has_model("dipole"):
         from ._bssrdf import shade_translucent
 
         on = ev.kind == 2
@@ -321,6 +335,8 @@ def radiance_components(scene: Scene, table, o, d, inside0, seed, pid) -> dict:
                 jnp.full((R,), -1, jnp.int32), jnp.zeros((R,), bool), jnp.zeros((R,), jnp.int32),
                 jnp.ones((R,), bool), jnp.zeros((R, 3), dt))
     if scene.settings.branching == "tree":
+        if scene.structure.has_model("random_walk"):
+            raise ValueError('branching="tree" is not available with random-walk materials; use branching="random"')
         L, evs = jax.vmap(lambda p: trace_tree(scene, table, p))(path)
         n = evs.kind.shape[1]
         # each node draws its own light samples: node j uses path id pid * n + j
@@ -329,8 +345,10 @@ def radiance_components(scene: Scene, table, o, d, inside0, seed, pid) -> dict:
         parts = shade(scene, table, flat, seed, pids.reshape(-1))
         parts = {k: jnp.sum(v.reshape(R, n, 3), axis=1) for k, v in parts.items()}
     else:
-        L, ev = trace_random(scene, table, path, seed, pid)
+        L, ev, walk = trace_random(scene, table, path, seed, pid)
         parts = shade(scene, table, ev, seed, pid)
+        if walk is not None:  # random-walk counters: scattering events, throughput the cap dropped
+            parts.update(walk_events=walk.events.astype(dt)[:, None], walk_capped=walk.capped)
     parts["specular"] = L
     return parts
 
@@ -426,7 +444,7 @@ def ray_queries_per_event(scene: Scene) -> int:
     lights = scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0]
     K = lights + n_random_lights(scene)
     per_event = K if scene.structure.has("diffuse") else 0
-    if scene.structure.has("translucent"):
+    if scene.structure.has_model("dipole"):
         N = s.sss_samples
         per_event += N * (1 + K)
         if any(m.single_scattering for m in scene.structure.materials if m.mtype == "translucent"):

@@ -21,6 +21,7 @@ import dipole
 from ._scene import (
     BRANCHING,
     SAMPLERS,
+    SSS_MODELS,
     Camera,
     Cylinders,
     Dielectric,
@@ -206,7 +207,7 @@ TOP_KEYS = ("camera", "render", "lights", "materials", "shapes")
 CAMERA_KEYS = ("eye", "look_at", "up", "fov", "width", "height")
 RENDER_KEYS = (
     "spp", "max_depth", "light_samples", "sss_samples", "single_samples", "seed",
-    "sampler", "branching", "chunk_size",
+    "sampler", "branching", "chunk_size", "walk_events",
 )
 LIGHT_KEYS = {
     "point": ("position", "intensity"),
@@ -218,7 +219,7 @@ MATERIAL_KEYS = {
     "diffuse": ("albedo", "checker"),
     "mirror": ("reflectance",),
     "dielectric": ("ior", "absorption"),
-    "translucent": ("ior", "preset", "sigma_a", "sigma_s", "g", "mm_per_unit", "single_scattering"),
+    "translucent": ("ior", "preset", "sigma_a", "sigma_s", "g", "mm_per_unit", "single_scattering", "model"),
 }
 SHAPE_KEYS = {
     "sphere": ("center", "radius"),
@@ -244,6 +245,7 @@ def validate_settings(settings: RenderSettings, source: str = "") -> RenderSetti
             _fail(source, where, f'chunk_size must be a positive integer (camera rays per chunk) or "auto", '
                   f"got {_kind_of(chunk)} ({_show(chunk)})")
     _integer(settings.max_depth, source, where, "max_depth", minimum=0)
+    _integer(settings.walk_events, source, where, "walk_events", minimum=1, maximum=INT32_MAX)
     _integer(settings.seed, source, where, "seed", minimum=0)
     for key, valid in (("sampler", SAMPLERS), ("branching", BRANCHING)):
         value = getattr(settings, key)
@@ -481,23 +483,48 @@ def _stack(rows: list[tuple[str, dict]], fields: dict[str, tuple[int, ...]], dty
     return out
 
 
-def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None, **overrides) -> Scene:
+def _sss_model(name, table, source, override):
+    """The model of translucent material `name`: its `model` key (default "dipole"), or
+    `override` (every translucent material) when that is given."""
+    where = f"materials.{name}"
+    model = table.get("model", "dipole") if override is None else override
+    key = "model" if override is None else "sss_model"
+    if not isinstance(model, str) or model not in SSS_MODELS:
+        hint = _suggest(model, SSS_MODELS) if isinstance(model, str) else ""
+        _fail(source, where, f"{key} must be one of {', '.join(repr(m) for m in SSS_MODELS)}, got {_show(model)}{hint}")
+    return model
+
+
+def _check_random_walk(name, params, settings, source):
+    where = f"materials.{name}"
+    sigma_t = np.asarray(params["sigma_a"]) + np.asarray(params["sigma_s"])
+    if not np.all(sigma_t > 0):
+        _fail(source, where, f"a random-walk medium needs sigma_a + sigma_s > 0 in every channel, got "
+              f"{_show(sigma_t.tolist())} (an empty channel never scatters nor absorbs; use a dielectric)")
+    if settings.branching == "tree":
+        _fail(source, "render", 'branching = "tree" is not available with random-walk materials '
+              f'(material {name!r}); use branching = "random"')
+
+
+def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None, sss_model: str | None = None,
+                    **overrides) -> Scene:
     """Build a validated `Scene` from a dictionary with the layout of a scene file.
 
     `overrides` replace keys of the [render] table (spp, max_depth, light_samples,
     sss_samples, seed, sampler, branching, chunk_size); None is ignored (chunk_size="auto"
     asks for the automatic chunk size).
     `dtype` is the floating type of every leaf (default: float64 when jax x64 is enabled,
-    else float32). Raises `SceneError` for anything that does not follow docs/scenes.md.
+    else float32). `sss_model` ("dipole" or "random_walk") replaces the `model` of every
+    translucent material. Raises `SceneError` for anything that does not follow docs/scenes.md.
     """
     dtype = jnp.result_type(float) if dtype is None else dtype
     # numbers are validated as float64 and again in `dtype`; overflow and underflow in
     # between are caught by those checks, not by numpy warnings
     with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
-        return _scene_from_dict(data, source, np.dtype(jax.dtypes.canonicalize_dtype(dtype)), overrides)
+        return _scene_from_dict(data, source, np.dtype(jax.dtypes.canonicalize_dtype(dtype)), overrides, sss_model)
 
 
-def _scene_from_dict(data, source, dtype, overrides) -> Scene:
+def _scene_from_dict(data, source, dtype, overrides, sss_model=None) -> Scene:
     if not isinstance(data, dict):
         _fail(source, "", f"a scene must be a table, got {_kind_of(data)}")
     _check_keys(data, TOP_KEYS, source, "", what="top-level table")
@@ -515,7 +542,12 @@ def _scene_from_dict(data, source, dtype, overrides) -> Scene:
     infos = []
     for name, table in mats_in.items():
         mtype, params, has_checker, ss, preset = _material(name, table, source)
-        infos.append(MaterialInfo(name, mtype, len(mat_rows[mtype]), has_checker, ss, preset))
+        model = "dipole"
+        if mtype == "translucent":
+            model = _sss_model(name, table, source, sss_model)
+            if model == "random_walk":
+                _check_random_walk(name, params, settings, source)
+        infos.append(MaterialInfo(name, mtype, len(mat_rows[mtype]), has_checker, ss, preset, model))
         mat_rows[mtype].append((f"materials.{name}", params))
     by_name = {m.name: m for m in infos}
 
@@ -667,10 +699,11 @@ def _check_priorities(shapes: list[tuple[str, ShapeInfo, dict]], source: str) ->
                       f"'priority' on the inner one higher")
 
 
-def load_scene(path: str | os.PathLike, *, dtype=None, **overrides) -> Scene:
+def load_scene(path: str | os.PathLike, *, dtype=None, sss_model: str | None = None, **overrides) -> Scene:
     """Load and validate a TOML scene file (see docs/scenes.md).
 
-    `overrides` replace [render] keys (spp, seed, max_depth, ...). Raises `SceneError`
+    `overrides` replace [render] keys (spp, seed, max_depth, ...); `sss_model`
+    ("dipole" or "random_walk") replaces the model of every translucent material. Raises `SceneError`
     naming the file, the key and what was expected.
     """
     path = os.fspath(path)
@@ -689,4 +722,4 @@ def load_scene(path: str | os.PathLike, *, dtype=None, **overrides) -> Scene:
         raise SceneError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{path}: TOML syntax error: {e}") from None
-    return scene_from_dict(data, source=path, dtype=dtype, **overrides)
+    return scene_from_dict(data, source=path, dtype=dtype, sss_model=sss_model, **overrides)

@@ -24,6 +24,7 @@ SHAPE_KINDS = ("sphere", "plane", "cylinder")
 MATERIAL_TYPES = ("diffuse", "mirror", "dielectric", "translucent")
 SAMPLERS = ("independent", "stratified", "cmj")
 BRANCHING = ("random", "tree")
+SSS_MODELS = ("dipole", "random_walk")
 
 
 class Camera(eqx.Module):
@@ -128,6 +129,9 @@ class MaterialInfo:
     has_checker: bool = False
     single_scattering: bool = True
     preset: str | None = None
+    # model of a translucent material (SSS_MODELS): "dipole" (the BSSRDF) or
+    # "random_walk" (a participating medium behind a smooth dielectric boundary)
+    model: str = "dipole"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,6 +151,9 @@ class RenderSettings:
     # queries per camera ray by render._integrator.auto_chunk_size (on the CPU: 128 for
     # glass_sphere, 16 for the milk scenes)
     chunk_size: int | None = None
+    # hard cap on the scattering events of one path in random-walk media; a path that
+    # reaches it is dropped and its throughput counted (render(..., aovs=True)["walk_capped"])
+    walk_events: int = 4096
 
     def replace(self, **changes) -> "RenderSettings":
         return dataclasses.replace(self, **changes)
@@ -170,6 +177,11 @@ class Structure:
 
     def has(self, mtype: str) -> bool:
         return any(s.mtype == mtype for s in self.shapes)
+
+    def has_model(self, model: str) -> bool:
+        """Whether some shape is made of a translucent material of this model."""
+        models = {m.name: m.model for m in self.materials if m.mtype == "translucent"}
+        return any(s.mtype == "translucent" and models[s.material] == model for s in self.shapes)
 
     @property
     def medium_shapes(self) -> tuple[int, ...]:

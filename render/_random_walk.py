@@ -1,0 +1,234 @@
+"""The random-walk model of a translucent material: a homogeneous participating medium
+(sigma_a, sigma_s per RGB channel, Henyey-Greenstein g) behind a smooth dielectric
+boundary of its ior, solved by volumetric path tracing (exact radiative transfer).
+
+A camera path meets the material's surface as it meets a dielectric (`interact`: Fresnel
+reflection or refraction, total internal reflection, nested media and priorities). Once
+it is inside a random-walk medium (the highest-priority solid around it is one), `walk`
+runs before the path's next bounce step and follows it until it leaves:
+
+* one channel is chosen uniformly per walk; every free-flight distance
+  (`dipole.sample_free_flight`) and every Henyey-Greenstein direction
+  (`dipole.sample_phase_cosine`) is drawn with that channel's sampling coefficients,
+  and the path weight is the balance heuristic over the three channels' densities of
+  the whole walk (`dipole.balance_step`, Mitsuba's ``volpathmis``): f / mean_k P_k,
+  bounded by 3 for a non-absorbing medium, where per-event weights multiply into
+  fireflies;
+* a flight shorter than the distance to the nearest surface scatters there (integrand
+  sigma_s e^(-sigma_t t) p_HG);
+* a flight that reaches the surface (integrand e^(-sigma_t t)) meets
+  the surface exactly as the camera path does (`interact`): Fresnel reflection back
+  into the medium (the walk goes on), refraction out (the walk ends and the camera path
+  continues in the scene: lights, environment, glass, diffuse surfaces), a pass-through
+  surface inside the medium, a light or an opaque object inside it;
+* Russian roulette after every scattering event with survival probability
+  min(1, max_c w_c) on the walk's own sampling weight w (unbiased: the survivors are
+  divided by it);
+* at most `settings.walk_events` scattering events per path: a path that reaches the
+  cap is dropped and its throughput added to the `walk_capped` AOV (the energy the cap
+  drops, in expectation exactly the radiance it would have carried is bounded by it
+  times the brightest light; the measured effect is in docs/benchmarks.md).
+
+Light reaches the medium along the camera path only (paths that leave it find the lights
+and the environment by themselves): unbiased, and noisy for small lights. `_nee` is the
+place for next-event estimation from scattering vertices through the refracting boundary
+(a straight shadow ray through a smooth dielectric is wrong); it contributes nothing yet.
+
+Sampling coefficients: the material's own (stop-gradient), or with
+`Scene.with_frozen_sampling` the frozen copy; the path weight carries the ratio to the
+current coefficients, so a fixed-key render is a smooth function of sigma_a, sigma_s and
+g (Russian roulette uses the frozen weights too). Derivatives: forward mode (`jax.jvp`,
+what the fitter uses). The walk is a `lax.while_loop`, which reverse mode (`jax.grad`)
+cannot differentiate; memory stays bounded by the chunk whatever the path lengths.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import dipole
+
+from . import _media
+from ._geometry import dot, layout, nearest_hit, safe_sqrt
+from ._integrator import Event, Path, _pick, interact
+from ._sampling import onb, uniform
+from ._scene import Scene, Structure
+
+DIM_WALK = 1 << 20  # walk iteration k uses dimensions DIM_WALK + 6 k + (1..5); a walk's channel DIM_WALK + 6 k0
+_NO_PRIORITY = np.iinfo(np.int32).min
+
+
+class WalkStats(NamedTuple):
+    """Per path: scattering events so far, walk iterations so far (scattering events
+    and surface events; they index the random numbers) and the throughput dropped by
+    the event cap (3,)."""
+
+    events: jnp.ndarray
+    iters: jnp.ndarray
+    capped: jnp.ndarray
+
+
+class Media(NamedTuple):
+    """Random-walk coefficients per medium solid (M rows; zero where not random walk),
+    per scene unit: current ones and those sampling draws from."""
+
+    rw: jnp.ndarray  # (M,) bool (static values)
+    sigma_s: jnp.ndarray  # (M, 3)
+    sigma_t: jnp.ndarray  # (M, 3)
+    g: jnp.ndarray  # (M, 3)
+    sigma_s_sampling: jnp.ndarray
+    sigma_t_sampling: jnp.ndarray
+    g_sampling: jnp.ndarray
+
+
+@functools.lru_cache(maxsize=64)
+def random_walk_slots(structure: Structure) -> np.ndarray:
+    """(S,) bool: which shape slots are made of a random-walk translucent material."""
+    lay = layout(structure)
+    models = {m.index: m.model for m in structure.materials if m.mtype == "translucent"}
+    return np.array([int(lay.mtype[s]) == 3 and models[int(lay.mindex[s])] == "random_walk"
+                     for s in range(lay.n_slots)], bool)
+
+
+def empty_stats(scene: Scene, n: int) -> WalkStats:
+    return WalkStats(jnp.zeros((n,), jnp.int32), jnp.zeros((n,), jnp.int32), jnp.zeros((n, 3), scene.dtype))
+
+
+def media(scene: Scene) -> Media:
+    lay = layout(scene.structure)
+    dt = scene.dtype
+    rw_slot = random_walk_slots(scene.structure)
+    tr = scene.translucent
+    fz = scene.frozen_sampling if scene.frozen_sampling is not None else tr
+    sg = jax.lax.stop_gradient
+    rows = []
+    for slot in lay.media:
+        if rw_slot[slot]:
+            i = int(lay.mindex[slot])
+            mm = tr.mm_per_unit[i]
+            mm_f = sg(fz.mm_per_unit[i])
+            rows.append((tr.sigma_s[i] * mm, (tr.sigma_a[i] + tr.sigma_s[i]) * mm, tr.g[i],
+                         sg(fz.sigma_s[i]) * mm_f, sg(fz.sigma_a[i] + fz.sigma_s[i]) * mm_f, sg(fz.g[i])))
+        else:
+            z = jnp.zeros(3, dt)
+            rows.append((z, z + 1, z, z, z + 1, z))
+    cols = [jnp.stack(c) for c in zip(*rows)]
+    return Media(jnp.asarray(rw_slot[lay.media]), *cols)
+
+
+def current(med: Media, table: _media.MediaTable, inside):
+    """(row of the medium around the path, whether it is a random-walk medium)."""
+    pr = jnp.where(inside, table.priority, _NO_PRIORITY)
+    i = jnp.argmax(pr)
+    return i, jnp.any(inside) & med.rw[i]
+
+
+def _scatter_direction(d, cos_t, u_phi):
+    s, t = onb(d)
+    sin_t = safe_sqrt(1 - cos_t * cos_t)
+    phi = 2 * jnp.pi * u_phi
+    return sin_t * jnp.cos(phi) * s + sin_t * jnp.sin(phi) * t + cos_t * d
+
+
+def _nee(scene: Scene, table, med: Media, x, i, seed, pid, it):
+    """Next-event estimate at the scattering vertex x inside medium row i (3,): the
+    radiance scattered towards the path by light arriving through the boundary (phase
+    function, boundary transmission and attenuation inside included), per unit of the
+    throughput that reaches x times the flight weight. Nothing yet: paths find the
+    lights by themselves (unbiased)."""
+    return jnp.zeros(3, scene.dtype)
+
+
+def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, seed, pid):
+    """Follow one path through the random-walk medium it is in (if any) until it leaves
+    it, ends on a surface inside it, is absorbed (Russian roulette) or reaches the event
+    cap. Returns (path, event, stats); a path not in a random-walk medium is returned as
+    it is."""
+    sg = jax.lax.stop_gradient
+    cap = scene.settings.walk_events
+    max_iters = 4 * cap + 64  # surface events between scatterings are bounded too
+
+    def in_walk(st):
+        return st.alive & current(med, table, st.inside)[1]
+
+    def cond(c):
+        return in_walk(c[0]) & (c[3] < max_iters)
+
+    def body(c):
+        st, ev, ws, k, thr_s, ratios, u_ch = c
+        i, _ = current(med, table, st.inside)
+        s_s, s_t, g = med.sigma_s[i], med.sigma_t[i], med.g[i]
+        s_sf, s_tf, g_f = med.sigma_s_sampling[i], med.sigma_t_sampling[i], med.g_sampling[i]
+        hit = nearest_hit(scene, st.o, st.d, st.last, st.inward)
+        u = uniform(seed, pid, DIM_WALK + 6 * ws.iters.astype(jnp.uint32) + jnp.arange(1, 6, dtype=jnp.uint32), scene.dtype)
+        t_s = dipole.sample_free_flight(u_ch, u[0], s_tf)
+        scatter = t_s < hit.t
+        # -- scattering inside the medium: flight, then a direction (both with the walk's channel)
+        t_sc = jnp.where(scatter, t_s, 0.0)
+        x = st.o + t_sc * st.d
+        cos_t = dipole.sample_phase_cosine(u_ch, u[1], g_f)
+        d_new = _scatter_direction(st.d, cos_t, u[2])
+        dens_fl = dipole.channel_densities(t_sc, s_tf, True)
+        dens = dens_fl * dipole.henyey_greenstein(cos_t, g_f)
+        m_sc, ratios_sc = dipole.balance_step(ratios, dens)
+        f_fl = s_s * jnp.exp(-s_t * t_sc)
+        m_sc = jnp.where(m_sc > 0, m_sc, 1.0)
+        w = f_fl * dipole.henyey_greenstein(cos_t, g) / m_sc
+        w_f = dipole.channel_densities(t_sc, s_tf, True) * (s_sf / s_tf) * dipole.henyey_greenstein(cos_t, g_f) / m_sc
+        q = jnp.clip(jnp.max(thr_s * w_f), 0.0, 1.0)  # Russian roulette survival
+        survive = u[3] < q
+        q_safe = jnp.where(q > 0, q, 1.0)
+        thr_sc = st.thr * w / sg(q_safe)
+        events = ws.events + scatter.astype(jnp.int32)
+        capped = scatter & survive & (events >= cap)
+        # next-event estimation at x: flight weight with the balance over the flight only
+        m_fl = jnp.mean(ratios * dens_fl)
+        L_nee = _nee(scene, table, med, x, i, seed, pid, ws.iters)
+        sc = st._replace(o=x, d=d_new, thr=thr_sc, last=jnp.asarray(-1, jnp.int32), inward=jnp.asarray(False),
+                         alive=survive & ~capped,
+                         L=st.L + st.thr * f_fl / jnp.where(m_fl > 0, m_fl, 1.0) * L_nee)
+        # -- the flight reaches the surface: the surface as the camera path meets it
+        t_hit = jnp.where(jnp.isfinite(hit.t), hit.t, 0.0)
+        dens_p = dipole.channel_densities(t_hit, s_tf, False)
+        m_p, ratios_p = dipole.balance_step(ratios, dens_p)
+        m_p = jnp.where(m_p > 0, m_p, 1.0)
+        # `interact` attenuates by e^(-sigma_t t) (the media table's extinction)
+        it = interact(scene, table, st._replace(thr=st.thr / m_p), hit)
+        take_r = ~it.branch | (u[3] < it.R)
+        w_r = jnp.where(it.branch, 1 / sg(jnp.where(it.R > 0, it.R, 1.0)), 1.0)
+        w_t = 1 / sg(jnp.where(it.R < 1, 1 - it.R, 1.0))
+        nxt = _pick(take_r, it.r._replace(thr=it.r.thr * w_r, L=it.L), it.t._replace(thr=it.t.thr * w_t, L=it.L))
+        # reflections inside the medium are part of the walk, not specular depth
+        nxt = nxt._replace(depth=jnp.where(current(med, table, nxt.inside)[1], st.depth, nxt.depth))
+        new_ev = it.ev_diffuse | (it.ev_translucent & ~take_r)
+        ev_w = jnp.where(it.ev_translucent, it.ev.w * w_t, it.ev.w)
+        ev_s = _pick(new_ev, it.ev._replace(w=ev_w), ev)
+
+        st2 = _pick(scatter, sc, nxt)
+        ev2 = _pick(scatter, ev, ev_s)
+        thr_s2 = jnp.where(scatter, thr_s * w_f / q_safe, thr_s * dens_p / m_p)
+        ratios2 = jnp.where(scatter, ratios_sc, ratios_p)
+        ws2 = WalkStats(events, ws.iters + 1, ws.capped + jnp.where(capped, thr_sc, 0.0))
+        return st2, ev2, ws2, k + 1, thr_s2, ratios2, u_ch
+
+    one = jnp.ones(3, scene.dtype)
+    u_ch = uniform(seed, pid, DIM_WALK + 6 * ws.iters.astype(jnp.uint32), scene.dtype)  # the walk's channel
+    c = (st, ev, ws, jnp.asarray(0, jnp.int32), one, one, u_ch)
+    st, ev, ws = jax.lax.while_loop(cond, body, c)[:3]
+    # a path still inside after max_iters surface events: dropped and counted
+    left = in_walk(st)
+    ws = ws._replace(capped=ws.capped + jnp.where(left, st.thr, 0.0))
+    return st._replace(alive=st.alive & ~left), ev, ws
+
+
+def step(scene: Scene, table, st: Path, ev: Event, ws: WalkStats, seed, pid, b, random_step):
+    """One bounce step of a camera path in a scene with random-walk media: the walk
+    through the medium the path is in (if any), then `random_step`."""
+    st, ev, ws = walk(scene, table, media(scene), st, ev, ws, seed, pid)
+    st, ev = random_step(scene, table, st, ev, seed, pid, b)
+    return st, ev, ws
