@@ -29,10 +29,11 @@ runs before the path's next bounce step and follows it until it leaves:
   drops, in expectation exactly the radiance it would have carried is bounded by it
   times the brightest light; the measured effect is in docs/benchmarks.md).
 
-Light reaches the medium along the camera path only (paths that leave it find the lights
-and the environment by themselves): unbiased, and noisy for small lights. `_nee` is the
-place for next-event estimation from scattering vertices through the refracting boundary
-(a straight shadow ray through a smooth dielectric is wrong); it contributes nothing yet.
+Light reaches the medium along the camera path (paths that leave it find sphere lights
+and the environment by themselves) and, from point and directional lights, which no path
+can hit, by next-event estimation at every scattering vertex through the refracting
+boundary (`_nee`: manifold next-event estimation on spheres and planes; a straight
+shadow ray through a smooth dielectric would be wrong).
 
 Sampling coefficients: the material's own (stop-gradient), or with
 `Scene.with_frozen_sampling` the frozen copy; the path weight carries the ratio to the
@@ -54,7 +55,7 @@ import numpy as np
 import dipole
 
 from . import _media
-from ._geometry import dot, layout, nearest_hit, safe_sqrt
+from ._geometry import dot, layout, lookup, nearest_hit, safe_sqrt
 from ._integrator import Event, Path, _pick, interact
 from ._sampling import onb, uniform
 from ._scene import Scene, Structure
@@ -78,6 +79,8 @@ class Media(NamedTuple):
     per scene unit: current ones and those sampling draws from."""
 
     rw: jnp.ndarray  # (M,) bool (static values)
+    slot: jnp.ndarray  # (M,) shape slot of each medium solid (static values)
+    ior: jnp.ndarray  # (M,)
     sigma_s: jnp.ndarray  # (M, 3)
     sigma_t: jnp.ndarray  # (M, 3)
     g: jnp.ndarray  # (M, 3)
@@ -118,7 +121,7 @@ def media(scene: Scene) -> Media:
             z = jnp.zeros(3, dt)
             rows.append((z, z + 1, z, z, z + 1, z))
     cols = [jnp.stack(c) for c in zip(*rows)]
-    return Media(jnp.asarray(rw_slot[lay.media]), *cols)
+    return Media(jnp.asarray(rw_slot[lay.media]), jnp.asarray(lay.media, jnp.int32), _media.media_table(scene).ior, *cols)
 
 
 def current(med: Media, table: _media.MediaTable, inside):
@@ -135,13 +138,80 @@ def _scatter_direction(d, cos_t, u_phi):
     return sin_t * jnp.cos(phi) * s + sin_t * jnp.sin(phi) * t + cos_t * d
 
 
-def _nee(scene: Scene, table, med: Media, x, i, seed, pid, it):
-    """Next-event estimate at the scattering vertex x inside medium row i (3,): the
-    radiance scattered towards the path by light arriving through the boundary (phase
-    function, boundary transmission and attenuation inside included), per unit of the
-    throughput that reaches x times the flight weight. Nothing yet: paths find the
-    lights by themselves (unbiased)."""
-    return jnp.zeros(3, scene.dtype)
+def _nee(scene: Scene, table, med: Media, x, d, i, inside):
+    """Next-event estimate at the scattering vertex x inside medium row i, for a path
+    travelling along d (3,): the radiance scattered back along -d by point and
+    directional lights through the refracting boundary, per unit of the throughput that
+    reaches x times the flight weight (sigma_s e^(-sigma_t t) / pdf):
+
+        L = sum_lights I T(cos_out) G / eta^2 e^(-sigma_t |p - x|) V(p -> light) p_HG(cos)
+
+    with p the boundary point where x -> p -> light obeys Snell's law and G the
+    generalized geometry term of that refracted connection (manifold next-event
+    estimation, `_connect`), T the Fresnel transmittance, 1/eta^2 the renderer's
+    radiance convention across the boundary (`_connect.render_scale`), V the shadow
+    test from p outwards (through dielectrics: their Fresnel transmittance, unrefracted)
+    and cos the cosine between the light's propagation direction -d_in and -d. On a
+    sphere or a plane (half-space) the connection is exact; inside a cylinder it is not
+    found and the estimate is 0 (paths still find sphere lights and the environment by
+    themselves; point and directional lights then light nothing inside it). Sphere
+    lights and the environment are left to the paths (no connection, no double count)."""
+    from . import _connect
+    from ._lights import transmittance, visible
+
+    dt = scene.dtype
+    pl, dl = scene.point_lights, scene.directional_lights
+    if pl.position.shape[0] + dl.direction.shape[0] == 0:
+        return jnp.zeros(3, dt)
+    lay = layout(scene.structure)
+    slot = med.slot[i]
+    kind = lookup(lay.kind, slot, -1)
+    kidx = lookup(lay.kind_index, slot, 0)
+    outside = _media.toggled(inside, i)
+    n_out, _ = _media.current(table, outside)
+    eta = med.ior[i] / n_out
+    s_t, g = med.sigma_t[i], med.g[i]
+    rw_kinds = {int(lay.kind[s]) for s in np.flatnonzero(random_walk_slots(scene.structure))}
+
+    def connect(point_fn_sphere, point_fn_plane, target):
+        conns = []
+        if 0 in rw_kinds:
+            k = jnp.clip(kidx, 0, lay.counts[0] - 1)
+            conns.append((kind == 0, point_fn_sphere(x, target, scene.spheres.center[k], scene.spheres.radius[k], eta)))
+        if 1 in rw_kinds:
+            k = jnp.clip(kidx, 0, lay.counts[1] - 1)
+            conns.append((kind == 1, point_fn_plane(x, target, scene.planes.point[k], scene.planes.normal[k], eta)))
+        if not conns:
+            return None
+        on, conn = conns[0]
+        conn = conn._replace(valid=conn.valid & on)
+        for on2, c2 in conns[1:]:
+            conn = _pick(on2, c2._replace(valid=c2.valid & on2), conn)
+        return conn
+
+    def arriving(conn):
+        """Fresnel, geometry, attenuation, visibility and phase of one connection (3,)."""
+        T = dipole.fresnel_transmittance(jnp.clip(conn.cos_out, 0, 1), eta)
+        if scene.structure.has("dielectric"):
+            V = transmittance(scene, table, conn.p, conn.d_out, conn.dist_out, slot, jnp.asarray(False), outside, -1)
+        else:
+            V = jnp.where(visible(scene, conn.p, conn.d_out, conn.dist_out, slot, jnp.asarray(False), -1), 1.0, 0.0)
+        ph = dipole.henyey_greenstein(dot(conn.d_in, d), g)
+        f = T * conn.G * _connect.render_scale(eta) * jnp.exp(-s_t * conn.dist_in) * V * ph
+        return jnp.where(conn.valid, f, 0.0)
+
+    L = jnp.zeros(3, dt)
+    if pl.position.shape[0]:
+        conn = jax.vmap(lambda y: connect(_connect.sphere_point, _connect.plane_point, y))(pl.position) \
+            if rw_kinds & {0, 1} else None
+        if conn is not None:
+            L = L + jnp.sum(pl.intensity * jax.vmap(arriving)(conn), axis=0)
+    if dl.direction.shape[0]:
+        conn = jax.vmap(lambda w: connect(_connect.sphere_direction, _connect.plane_direction, w))(dl.direction) \
+            if rw_kinds & {0, 1} else None
+        if conn is not None:
+            L = L + jnp.sum(dl.irradiance * jax.vmap(arriving)(conn), axis=0)
+    return L
 
 
 def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, seed, pid):
@@ -188,7 +258,7 @@ def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, se
         capped = scatter & survive & (events >= cap)
         # next-event estimation at x: flight weight with the balance over the flight only
         m_fl = jnp.mean(ratios * dens_fl)
-        L_nee = _nee(scene, table, med, x, i, seed, pid, ws.iters)
+        L_nee = _nee(scene, table, med, x, st.d, i, st.inside)
         sc = st._replace(o=x, d=d_new, thr=thr_sc, last=jnp.asarray(-1, jnp.int32), inward=jnp.asarray(False),
                          alive=survive & ~capped,
                          L=st.L + st.thr * f_fl / jnp.where(m_fl > 0, m_fl, 1.0) * L_nee)

@@ -265,6 +265,40 @@ def test_milk_sphere_matches_mitsuba_volumetric_reference():
     assert abs(rel_mean) < 0.01
 
 
+# -- next-event estimation through the boundary ---------------------------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("ior", [1.0, 1.3])
+def test_point_light_through_the_boundary_matches_a_small_sphere_light(ior):
+    """A point light of intensity L_e pi rho^2 lights the medium only by next-event
+    estimation through the refracting boundary (manifold NEE: no path can hit it); a
+    sphere light of radius rho and radiance L_e at the same place (the same irradiance
+    outside it) is found by the paths themselves. The walk's light must agree in
+    expectation up to the light's finite size (angular radius 11.5 degrees here).
+    The sphere light's specular highlight on the boundary, which the point light has
+    not, is rendered apart (a black medium: all entering light absorbed) and subtracted.
+    About 4 minutes on 2 loaded cores."""
+    sph = [{"type": "sphere", "center": [0.0, 0.0, 0.0], "radius": 1.0, "material": "m"}]
+    rho, Le, c = 1.0, 10.0, [3.0, 4.0, 0.0]
+    kw = dict(env=0.0, size=4, spp=2048, eye=(0.0, 0.0, 6.0), fov=20.0)
+    m = _medium([0.02, 0.05, 0.1], [1.0, 1.5, 2.0], g=0.2, ior=ior)
+    point = _scene(m, sph, lights=[{"type": "point", "position": c, "intensity": Le * np.pi * rho**2}], **kw)
+    sphere_light = [{"type": "sphere", "center": c, "radius": rho, "radiance": Le}]
+    sphere = _scene(m, sph, lights=sphere_light, **kw)
+    black = _scene(_medium(1e4, 0.0, ior=ior), sph, lights=sphere_light, **kw)
+
+    def means(scene, keys):
+        return np.array([np.asarray(_render(scene, jax.random.key(k)), np.float64).mean(axis=(0, 1)) for k in keys])
+
+    p, s, b = means(point, range(4)), means(sphere, range(10, 18)), means(black, range(20, 24))
+    walk = s.mean(0) - b.mean(0)
+    se = np.sqrt(p.var(0, ddof=1) / len(p) + s.var(0, ddof=1) / len(s) + b.var(0, ddof=1) / len(b))
+    print(f"ior {ior}: point NEE {p.mean(0)}, sphere light found {walk} +- {se}")
+    assert np.all(p.mean(0) > 0.01)  # a point-lit medium is not black
+    assert np.all(np.abs(p.mean(0) - walk) < 4 * se + 0.03 * p.mean(0)), (p.mean(0), walk, se)
+
+
 # -- gradients --------------------------------------------------------------------------------
 
 
