@@ -356,8 +356,11 @@ def test_dipole_and_glass_scenes_compile_none_of_the_walk(monkeypatch):
     glass = _scene({"type": "dielectric", "ior": 1.5}, SPHERE, spp=1, size=2)
     milk = _scene({"type": "translucent", "preset": "wholemilk"}, SPHERE, spp=1, size=2, sss_samples=1, light_samples=1)
     for s in (glass, milk):
-        render.render(s)
+        jax.eval_shape(lambda: render.render(s))  # traces the whole render, compiles nothing
     assert not milk.structure.has_model("random_walk")
+    walk = _scene(_medium(0.1, 1.0), SPHERE, spp=1, size=2)
+    with pytest.raises(AssertionError, match="the random walk was traced"):  # the check is not vacuous
+        jax.eval_shape(lambda: render.render(walk))
 
 
 def test_sss_model_override_and_default():
