@@ -243,11 +243,13 @@ def test_half_space_under_uniform_sky_matches_chandrasekhar(albedo):
 def test_milk_sphere_matches_mitsuba_volumetric_reference():
     """milk_sphere with the random walk against Mitsuba 3's volpathmis (8x8 blocks,
     rendered here at 1/8 resolution): mean within 1 %, block RMSE at the noise of the
-    two renders (ours from two independent keys, Mitsuba's from its notes: 0.86 %)."""
+    two renders (ours from two independent keys, Mitsuba's from its notes: 0.86 %).
+    At the default 1024 spp (GLASSMILK_RW_SPP) about 11 min on 2 loaded cores: mean
+    +0.22 %, block RMSE 8.9 % against a combined noise of 10.8 %."""
     from render._image_io import read_image
 
     ref = np.asarray(read_image(os.path.join(HERE, "data", "milk_sphere_volpath_x8.exr")), np.float64)
-    spp = int(os.environ.get("GLASSMILK_RW_SPP", "512"))
+    spp = int(os.environ.get("GLASSMILK_RW_SPP", "1024"))
     scene = render.load_scene(os.path.join(SCENES, "milk_sphere.toml"), dtype=F32, sss_model="random_walk",
                               spp=spp, chunk_size=256)
     scene = scene.with_camera(width=24, height=24)
