@@ -21,7 +21,7 @@ import dipole
 from ._scene import (
     BRANCHING,
     SAMPLERS,
-    SSS_MODELS,
+    TRANSLUCENT_MODELS,
     Camera,
     Cylinders,
     Dielectric,
@@ -489,9 +489,9 @@ def _sss_model(name, table, source, override):
     where = f"materials.{name}"
     model = table.get("model", "dipole") if override is None else override
     key = "model" if override is None else "sss_model"
-    if not isinstance(model, str) or model not in SSS_MODELS:
-        hint = _suggest(model, SSS_MODELS) if isinstance(model, str) else ""
-        _fail(source, where, f"{key} must be one of {', '.join(repr(m) for m in SSS_MODELS)}, got {_show(model)}{hint}")
+    if not isinstance(model, str) or model not in TRANSLUCENT_MODELS:
+        hint = _suggest(model, TRANSLUCENT_MODELS) if isinstance(model, str) else ""
+        _fail(source, where, f"{key} must be one of {', '.join(repr(m) for m in TRANSLUCENT_MODELS)}, got {_show(model)}{hint}")
     return model
 
 

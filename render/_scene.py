@@ -24,7 +24,7 @@ SHAPE_KINDS = ("sphere", "plane", "cylinder")
 MATERIAL_TYPES = ("diffuse", "mirror", "dielectric", "translucent")
 SAMPLERS = ("independent", "stratified", "cmj")
 BRANCHING = ("random", "tree")
-SSS_MODELS = ("dipole", "random_walk")
+TRANSLUCENT_MODELS = ("dipole", "random_walk")
 
 
 class Camera(eqx.Module):
@@ -129,7 +129,7 @@ class MaterialInfo:
     has_checker: bool = False
     single_scattering: bool = True
     preset: str | None = None
-    # model of a translucent material (SSS_MODELS): "dipole" (the BSSRDF) or
+    # model of a translucent material (TRANSLUCENT_MODELS): "dipole" (the BSSRDF) or
     # "random_walk" (a participating medium behind a smooth dielectric boundary)
     model: str = "dipole"
 
