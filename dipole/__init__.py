@@ -21,6 +21,10 @@ _NAMES = {
         "pbd_profile", "pbd_profile_rows", "pbd_radius_pdf", "pbd_radius_pdf_rows", "pbd_rows", "pbd_sample_radius",
         "pbd_sample_radius_rows", "pbd_sampler", "pbd_table", "pbd_tables",
     ),
+    "_medium": (
+        "balance_step", "channel_densities", "free_flight_pass_probability", "free_flight_pdf", "pass_weight",
+        "phase_pdf", "phase_weight", "sample_channel", "sample_free_flight", "sample_phase_cosine", "scatter_weight",
+    ),
     "_materials": ("Preset", "UnknownPresetError", "preset", "presets", "validity_notes"),
     "_table": ("ALBEDO_THRESHOLD", "PresetRow", "preset_table", "preset_units"),
     "_profile": ("DipoleCoefficients", "dipole_coefficients", "profile", "total_diffuse_reflectance"),

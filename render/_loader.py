@@ -216,7 +216,7 @@ TOP_KEYS = ("camera", "render", "lights", "materials", "shapes")
 CAMERA_KEYS = ("eye", "look_at", "up", "fov", "width", "height")
 RENDER_KEYS = (
     "spp", "max_depth", "light_samples", "sss_samples", "single_samples", "seed",
-    "sampler", "branching", "chunk_size", "transport", "mis",
+    "sampler", "branching", "chunk_size", "transport", "mis", "walk_events",
 )
 LIGHT_KEYS = {
     "point": ("position", "intensity"),
@@ -254,6 +254,7 @@ def validate_settings(settings: RenderSettings, source: str = "") -> RenderSetti
             _fail(source, where, f'chunk_size must be a positive integer (camera rays per chunk) or "auto", '
                   f"got {_kind_of(chunk)} ({_show(chunk)})")
     _integer(settings.max_depth, source, where, "max_depth", minimum=0)
+    _integer(settings.walk_events, source, where, "walk_events", minimum=1, maximum=INT32_MAX)
     _integer(settings.seed, source, where, "seed", minimum=0)
     for key, valid in (("sampler", SAMPLERS), ("branching", BRANCHING), ("transport", TRANSPORTS), ("mis", MIS)):
         value = getattr(settings, key)
@@ -372,14 +373,6 @@ def _translucent(name, table, source, where):
     if not np.any(sigma_a + sigma_s > 0):
         _fail(source, where, "sigma_a + sigma_s must be > 0 in some channel (the medium is empty)")
     return dict(sigma_a=sigma_a, sigma_s=sigma_s, g=g, ior=ior, mm_per_unit=mm), ss, table.get("preset")
-
-
-def _model(name, table, source) -> str:
-    model = table.get("model", "dipole")
-    if not isinstance(model, str) or model not in TRANSLUCENT_MODELS:
-        _fail(source, f"materials.{name}", f"model must be one of {', '.join(map(repr, TRANSLUCENT_MODELS))}, "
-              f"got {_show(model)}{_suggest(model, TRANSLUCENT_MODELS)}")
-    return model
 
 
 def _material(name, table, source):
@@ -517,14 +510,42 @@ class CheckedScene(NamedTuple):
 RESOLUTION_KEYS = ("width", "height")  # overrides of the camera's image size
 
 
-def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None, **overrides) -> Scene:
+def _sss_model(name, table, source, override):
+    """The model of translucent material `name`: its `model` key (default "dipole"), or
+    `override` (every translucent material) when that is given."""
+    where = f"materials.{name}"
+    model = table.get("model", "dipole") if override is None else override
+    key = "model" if override is None else "sss_model"
+    if not isinstance(model, str) or model not in TRANSLUCENT_MODELS:
+        hint = _suggest(model, TRANSLUCENT_MODELS) if isinstance(model, str) else ""
+        _fail(source, where, f"{key} must be one of {', '.join(repr(m) for m in TRANSLUCENT_MODELS)}, got {_show(model)}{hint}")
+    return model
+
+
+def _check_random_walk(name, params, settings, source):
+    where = f"materials.{name}"
+    sigma_t = np.asarray(params["sigma_a"]) + np.asarray(params["sigma_s"])
+    if not np.all(sigma_t > 0):
+        _fail(source, where, f"a random-walk medium needs sigma_a + sigma_s > 0 in every channel, got "
+              f"{_show(sigma_t.tolist())} (an empty channel never scatters nor absorbs; use a dielectric)")
+    if settings.branching == "tree":
+        _fail(source, "render", 'branching = "tree" is not available with random-walk materials '
+              f'(material {name!r}); use branching = "random"')
+    if settings.transport == "path":
+        _fail(source, "render", 'transport = "path" is not available with random-walk materials yet '
+              f'(material {name!r}): use transport = "whitted" (the walk itself is exact transport inside the medium)')
+
+
+def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None, sss_model: str | None = None,
+                    **overrides) -> Scene:
     """Build a validated `Scene` from a dictionary with the layout of a scene file.
 
     `overrides` replace keys of the [render] table (spp, max_depth, light_samples,
     sss_samples, seed, sampler, branching, chunk_size, transport, mis) and the camera's
     `width` and `height`; None is ignored (chunk_size="auto" asks for the automatic chunk size).
     `dtype` is the floating type of every leaf (default: float64 when jax x64 is enabled,
-    else float32). Raises `SceneError` for anything that does not follow docs/scenes.md.
+    else float32). `sss_model` ("dipole", "pbd" or "random_walk") replaces the `model` of every
+    translucent material. Raises `SceneError` for anything that does not follow docs/scenes.md.
     """
     import jax
     import jax.numpy as jnp
@@ -533,17 +554,18 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None,
     # numbers are validated as float64 and again in `dtype`; overflow and underflow in
     # between are caught by those checks, not by numpy warnings
     with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
-        return _scene_from_dict(data, source, np.dtype(jax.dtypes.canonicalize_dtype(dtype)), overrides)
+        return _scene_from_dict(data, source, np.dtype(jax.dtypes.canonicalize_dtype(dtype)), overrides, sss_model)
 
 
-def check_dict(data: dict[str, Any], *, source: str = "<dict>", dtype="float32", **overrides) -> CheckedScene:
+def check_dict(data: dict[str, Any], *, source: str = "<dict>", dtype="float32", sss_model: str | None = None,
+               **overrides) -> CheckedScene:
     """Every check of `scene_from_dict` (`dtype`: the floating type the leaves must fit,
     a NumPy name) without building the scene: plain Python and NumPy, no JAX."""
     with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
-        return _scene_from_dict(data, source, np.dtype(dtype), overrides, build=False)
+        return _scene_from_dict(data, source, np.dtype(dtype), overrides, sss_model, build=False)
 
 
-def _scene_from_dict(data, source, dtype, overrides, build=True):
+def _scene_from_dict(data, source, dtype, overrides, sss_model=None, build=True):
     if not isinstance(data, dict):
         _fail(source, "", f"a scene must be a table, got {_kind_of(data)}")
     _check_keys(data, TOP_KEYS, source, "", what="top-level table")
@@ -565,7 +587,11 @@ def _scene_from_dict(data, source, dtype, overrides, build=True):
     infos = []
     for name, table in mats_in.items():
         mtype, params, has_checker, ss, preset = _material(name, table, source)
-        model = _model(name, table, source) if mtype == "translucent" else "dipole"
+        model = "dipole"
+        if mtype == "translucent":
+            model = _sss_model(name, table, source, sss_model)
+            if model == "random_walk":
+                _check_random_walk(name, params, settings, source)
         infos.append(MaterialInfo(name, mtype, len(mat_rows[mtype]), has_checker, ss, preset, model))
         mat_rows[mtype].append((f"materials.{name}", params))
     by_name = {m.name: m for m in infos}
@@ -838,20 +864,21 @@ def _read_toml(path: str) -> dict:
         raise SceneError(f"{path}: TOML syntax error: {e}") from None
 
 
-def load_scene(path: str | os.PathLike, *, dtype=None, **overrides) -> Scene:
+def load_scene(path: str | os.PathLike, *, dtype=None, sss_model: str | None = None, **overrides) -> Scene:
     """Load and validate a TOML scene file (see docs/scenes.md).
 
     `overrides` replace [render] keys (spp, seed, max_depth, ...) and the camera's
-    resolution (``width=64, height=48``). Raises `SceneError` naming the file, the key
-    and what was expected.
+    resolution (``width=64, height=48``); `sss_model` ("dipole", "pbd" or "random_walk")
+    replaces the model of every translucent material. Raises `SceneError` naming the
+    file, the key and what was expected.
     """
     path = os.fspath(path)
-    return scene_from_dict(_read_toml(path), source=path, dtype=dtype, **overrides)
+    return scene_from_dict(_read_toml(path), source=path, dtype=dtype, sss_model=sss_model, **overrides)
 
 
-def check_scene(path: str | os.PathLike, *, dtype="float32", **overrides) -> CheckedScene:
+def check_scene(path: str | os.PathLike, *, dtype="float32", sss_model: str | None = None, **overrides) -> CheckedScene:
     """Every check of `load_scene` (same arguments; `dtype` a NumPy name) without
     building the scene, and without importing JAX: the command line runs it first, so a
     bad scene file's error comes at once. Returns the settings and the image size."""
     path = os.fspath(path)
-    return check_dict(_read_toml(path), source=path, dtype=dtype, **overrides)
+    return check_dict(_read_toml(path), source=path, dtype=dtype, sss_model=sss_model, **overrides)

@@ -22,9 +22,10 @@ SHAPE_KINDS = ("sphere", "plane", "cylinder")
 MATERIAL_TYPES = ("diffuse", "mirror", "dielectric", "translucent")
 SAMPLERS = ("independent", "stratified", "cmj")
 BRANCHING = ("random", "tree")
-TRANSLUCENT_MODELS = ("dipole", "pbd")
-"""Models of a translucent material: the J01 dipole (+ J01 single scattering) and photon
-beam diffusion (tabulated multiple + single scattering, `dipole.pbd_profile`)."""
+TRANSLUCENT_MODELS = ("dipole", "pbd", "random_walk")
+"""Models of a translucent material: the J01 dipole (+ J01 single scattering), photon
+beam diffusion (tabulated multiple + single scattering, `dipole.pbd_profile`) and the
+random walk (a participating medium behind a smooth dielectric boundary, render._random_walk)."""
 TRANSPORTS = ("whitted", "path")
 MIS = ("power", "balance", "nee", "bsdf")
 
@@ -49,7 +50,8 @@ class MaterialInfo:
     has_checker: bool = False
     single_scattering: bool = True
     preset: str | None = None
-    # model of a translucent material's subsurface transport (TRANSLUCENT_MODELS)
+    # model of a translucent material (TRANSLUCENT_MODELS): "dipole" or "pbd" (a BSSRDF at
+    # the surface) or "random_walk" (a participating medium behind a smooth dielectric boundary)
     model: str = "dipole"
 
 
@@ -77,6 +79,9 @@ class RenderSettings:
     # surfaces for sphere lights and the environment ("power" or "balance" heuristic;
     # "nee" or "bsdf": one strategy alone)
     mis: Literal["power", "balance", "nee", "bsdf"] = "power"
+    # hard cap on the scattering events of one path in random-walk media; a path that
+    # reaches it is dropped and its throughput counted (render(..., aovs=True)["walk_capped"])
+    walk_events: int = 4096
 
     def replace(self, **changes) -> "RenderSettings":
         return dataclasses.replace(self, **changes)
@@ -100,6 +105,16 @@ class Structure:
 
     def has(self, mtype: str) -> bool:
         return any(s.mtype == mtype for s in self.shapes)
+
+    def has_bssrdf(self) -> bool:
+        """Whether some shape is made of a translucent material shaded at its surface (a
+        BSSRDF model: the dipole or PBD), rather than by a random walk inside."""
+        return self.has_model("dipole") or self.has_model("pbd")
+
+    def has_model(self, model: str) -> bool:
+        """Whether some shape is made of a translucent material of this model."""
+        models = {m.name: m.model for m in self.materials if m.mtype == "translucent"}
+        return any(s.mtype == "translucent" and models[s.material] == model for s in self.shapes)
 
     @property
     def medium_shapes(self) -> tuple[int, ...]:

@@ -61,7 +61,7 @@ def test_slab_matches_the_integral_of_the_profile():
 
 
 def test_unknown_model_is_refused_naming_the_key():
-    with pytest.raises(render.SceneError, match=r"materials\.milk.*model.*'dipole'.*'pbd'.*got \"pdb\""):
+    with pytest.raises(render.SceneError, match=r"materials\.milk.*model must be one of 'dipole', 'pbd', 'random_walk', got \"pdb\""):
         render.scene_from_dict(slab("pdb"))
 
 
