@@ -14,7 +14,22 @@ vanishes exactly when the tangential parts of ``eta d_in`` and ``d_out`` agree
 (``eta sin theta_in = sin theta_out``, coplanarity included), ``eta = n_in / n_out``.
 On a sphere and a plane the stationary point lies in the plane of x, y and the centre
 (the normal), so p is a 1-D root found by a bracketed, safeguarded Newton iteration
-(`_newton_bracketed`) with a fixed number of steps.
+(`_newton_bracketed`) with a fixed number of steps. On the side of a capped cylinder it
+is a 2-D stationary point (Newton with the Hessian); each cap is a plane.
+
+Functions (one sample each; ``eta = n_inside / n_outside``):
+
+* `sphere_point(x, y, center, radius, eta)`, `sphere_direction(x, light_direction,
+  center, radius, eta)`: the minimum of the optical path; `sphere_point_all` /
+  `sphere_direction_all` add the second refracted ray (a maximum) found near the
+  caustic of grazing entry, stacked on a leading axis of 2.
+* `plane_point(x, y, point, normal, eta)`, `plane_direction(...)`: the half-space
+  behind `normal` (the unique solution).
+* `cylinder_point(x, y, base, axis, radius, height, eta)`, `cylinder_direction(...)`:
+  side, bottom cap, top cap stacked on a leading axis of 3.
+
+Where a function returns several connections (a leading axis), each valid one is a
+separate path of light: the caller sums their contributions.
 
 Units and conventions (the geometry term)
 -----------------------------------------
@@ -192,6 +207,10 @@ def _tube_G(ray, hit, x, d_in, eta):
     return safe_div(1.0, jnp.abs(det), 0.0)
 
 
+def _stack(conns):
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *conns)
+
+
 def _point_ray(y, w0):
     a, b = onb(w0)
     return lambda uv: (y, normalize(w0 + uv[0] * a + uv[1] * b))
@@ -234,7 +253,7 @@ def _sphere_hit(center, radius):
     return hit
 
 
-def _sphere_solve(x, center, radius, eta, e1, y2, distant):
+def _sphere_solve(x, center, radius, eta, e1, y2, distant, branch=0):
     """The refraction point on a sphere in the plane of x, the centre and e1 (the
     unit direction from the centre towards the light, or the light's direction).
 
@@ -243,7 +262,8 @@ def _sphere_solve(x, center, radius, eta, e1, y2, distant):
     (cos alpha = R / y2; pi/2 for a distant light); g = dL/dphi / R, the derivative
     of the optical path, is sampled on a grid over it; of the brackets where g goes
     from negative to positive (the local minima of the optical path) the one with the
-    smallest path is refined. Returns (phi, e2, found)."""
+    smallest path is refined; with ``branch=1`` the same for the local maxima (g from
+    positive to negative). Returns (phi, e2, found)."""
     rel = x - center
     a = dot(rel, e1)
     perp = rel - a * e1
@@ -281,6 +301,12 @@ def _sphere_solve(x, center, radius, eta, e1, y2, distant):
         alpha = jnp.arccos(jax.lax.stop_gradient(ratio))
     alpha_s = jax.lax.stop_gradient(alpha)
     grid = alpha_s * jnp.linspace(-1.0, 1.0, N_GRID + 1, dtype=x.dtype)
+    sign = 1.0 if branch == 0 else -1.0  # the Newton iteration wants g increasing
+
+    def path_and_slope(phi, prm, _f=path_and_slope):
+        L, g = _f(phi, prm)
+        return L, sign * g
+
     Ls, gs = jax.vmap(lambda t: path_and_slope(t, prm_s))(grid)
     brk = (gs[:-1] <= 0) & (gs[1:] > 0)
     score = jnp.where(brk, jnp.minimum(Ls[:-1], Ls[1:]), jnp.inf)
@@ -294,7 +320,7 @@ def _sphere_solve(x, center, radius, eta, e1, y2, distant):
     return phi, e2, found
 
 
-def sphere_point(x, y, center, radius, eta) -> Connection:
+def sphere_point(x, y, center, radius, eta, branch: int = 0) -> Connection:
     """Refracted connection from x inside a sphere to a point light at y outside.
 
     **Arguments:** `x` (3,) inside (|x - c| < R); `y` (3,) outside; `center` (3,),
@@ -311,12 +337,13 @@ def sphere_point(x, y, center, radius, eta) -> Connection:
     stationary point is on the far side of the sphere seen from y. Total internal
     reflection never blocks a solution that exists: at a root with cos_out > 0 the
     tangential Snell condition gives sin(theta_out) = eta sin(theta_in) < 1.
+    `branch=1` (static) returns instead a local maximum of the optical path, the
+    second refracted ray where two reach x (`sphere_point_all` returns both).
     """
-    dt = x.dtype
     v = y - center
     y2 = _norm(v)
     e1 = normalize(v)
-    phi, e2, found = _sphere_solve(x, center, radius, eta, e1, y2, False)
+    phi, e2, found = _sphere_solve(x, center, radius, eta, e1, y2, False, branch)
     n = jnp.cos(phi) * e1 + jnp.sin(phi) * e2
     p = center + radius * n
     vo = y - p
@@ -326,7 +353,7 @@ def sphere_point(x, y, center, radius, eta) -> Connection:
     return _finish(x, p, n, d_out, _norm(vo), eta, ok, _point_ray(y, -d_out), _sphere_hit(center, radius))
 
 
-def sphere_direction(x, light_direction, center, radius, eta) -> Connection:
+def sphere_direction(x, light_direction, center, radius, eta, branch: int = 0) -> Connection:
     """Refracted connection from x inside a sphere to a directional light.
 
     **Arguments:** `light_direction` (3,) unit, the way the light travels
@@ -338,12 +365,26 @@ def sphere_direction(x, light_direction, center, radius, eta) -> Connection:
     """
     w = light_direction
     e1 = -w
-    phi, e2, found = _sphere_solve(x, center, radius, eta, e1, jnp.asarray(jnp.inf, x.dtype), True)
+    phi, e2, found = _sphere_solve(x, center, radius, eta, e1, jnp.asarray(jnp.inf, x.dtype), True, branch)
     n = jnp.cos(phi) * e1 + jnp.sin(phi) * e2
     p = center + radius * n
     rel = x - center
     ok = found & (dot(rel, rel) < radius * radius)
     return _finish(x, p, n, e1, jnp.asarray(jnp.inf, x.dtype), eta, ok, _beam_ray(p, w), _sphere_hit(center, radius))
+
+
+def sphere_point_all(x, y, center, radius, eta) -> Connection:
+    """Both refracted connections of `sphere_point`, stacked on a leading axis of 2:
+    the path's minimum (index 0, the same as `sphere_point`) and a maximum (index 1,
+    valid only near the caustic of grazing entry, where two rays from y reach x).
+    The irradiance at x is the sum over the valid ones."""
+    return _stack([sphere_point(x, y, center, radius, eta, 0), sphere_point(x, y, center, radius, eta, 1)])
+
+
+def sphere_direction_all(x, light_direction, center, radius, eta) -> Connection:
+    """Both connections of `sphere_direction` (see `sphere_point_all`)."""
+    return _stack([sphere_direction(x, light_direction, center, radius, eta, 0),
+                   sphere_direction(x, light_direction, center, radius, eta, 1)])
 
 
 # -- plane -----------------------------------------------------------------------------
@@ -410,3 +451,146 @@ def plane_direction(x, light_direction, point, normal, eta) -> Connection:
     ok = (hx > 0) & (cos_o > 0) & (sin2_i < 1)
     p = x + safe_div(hx, cos_i, 0.0) * d_in
     return _finish(x, p, normal, -w, jnp.asarray(jnp.inf, x.dtype), eta, ok, _beam_ray(p, w), _plane_hit(point, normal))
+
+
+# -- capped cylinder -------------------------------------------------------------------
+def _cylinder_hit(base, axis, radius):
+    """Entry of a line into the infinite cylinder (the side), and the side's normal."""
+
+    def hit(o, w):
+        rel = o - base
+        op = rel - dot(rel, axis) * axis
+        dp = w - dot(w, axis) * axis
+        A = dot(dp, dp)
+        B = dot(op, dp)
+        cr = jnp.cross(op, dp)
+        disc = A * radius * radius - dot(cr, cr)
+        C = dot(op, op) - radius * radius
+        sq = safe_sqrt(disc)
+        q = -(B + jnp.where(B >= 0, sq, -sq))
+        t = jnp.minimum(safe_div(q, A, 0.0), safe_div(C, q, 0.0))
+        pt = o + t * w
+        r = pt - base
+        return pt, normalize(r - dot(r, axis) * axis)
+
+    return hit
+
+
+def _cylinder_side(x, target, base, axis, radius, height, eta, distant):
+    """Refraction point on the side of a capped cylinder: a 2-D stationary point of
+    the optical path over (R phi, z), by Newton's method with the Hessian (a step
+    along -gradient where the Hessian is not positive definite; steps capped at
+    R/2), from the point where the straight line x -> light leaves the side."""
+    u, v = onb(axis)
+
+    def point(q, prm):
+        base, axis, u, v, radius = prm[:5]
+        phi = q[0] / radius
+        n = jnp.cos(phi) * u + jnp.sin(phi) * v
+        return base + q[1] * axis + radius * n, n
+
+    def path(q, prm):
+        x, target, eta = prm[5:]
+        p, _ = point(q, prm)
+        li = _norm(p - x)
+        lo = -dot(p, -target) if distant else _norm(target - p)
+        return eta * li + lo
+
+    prm = (base, axis, u, v, radius, x, target, eta)
+    prm_s = jax.lax.stop_gradient(prm)
+    grad = jax.grad(path)
+    hess = jax.jacfwd(grad)
+
+    # start: where the straight line from x towards the light leaves the side
+    d0 = -target if distant else normalize(target - x)
+    rel = x - base
+    op = rel - dot(rel, axis) * axis
+    dp = d0 - dot(d0, axis) * axis
+    A = dot(dp, dp)
+    B = dot(op, dp)
+    Cc = dot(op, op) - radius * radius
+    t1 = safe_div(-B + safe_sqrt(B * B - A * Cc), A, 0.0)
+    p0 = x + t1 * d0 - base
+    r0 = p0 - dot(p0, axis) * axis
+    q0 = jnp.stack([radius * jnp.arctan2(dot(r0, v), dot(r0, u)), jnp.clip(dot(p0, axis), 0.0, height)])
+    q0 = jax.lax.stop_gradient(q0)
+
+    def step(q, prm):
+        g = grad(q, prm)
+        H = hess(q, prm)
+        det = H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0]
+        pd = (det > 0) & (H[0, 0] > 0)
+        newton = -jnp.stack([H[1, 1] * g[0] - H[0, 1] * g[1], H[0, 0] * g[1] - H[1, 0] * g[0]]) / jnp.where(pd, det, 1)
+        return jnp.where(pd, newton, -g * radius), g, H, det
+
+    def body(_, q):
+        dq, _, _, _ = step(q, prm_s)
+        size = _norm(dq)
+        cap = 0.5 * radius
+        return q + dq * jnp.where(size > cap, cap / jnp.where(size > cap, size, 1), 1.0)
+
+    q_star = jax.lax.fori_loop(0, N_NEWTON, body, q0)
+    # one Newton step with gradients on: the implicit-function derivative
+    g = grad(q_star, prm)
+    H = hess(q_star, prm)
+    det = H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0]
+    ok_h = jnp.abs(det) > 0
+    dq = -jnp.stack([H[1, 1] * g[0] - H[0, 1] * g[1], H[0, 0] * g[1] - H[1, 0] * g[0]]) / jnp.where(ok_h, det, 1)
+    q = q_star + jnp.where(ok_h, dq, 0.0)
+    p, n = point(q, prm)
+    inside_z = (q[1] > 0) & (q[1] < height)
+    return p, n, inside_z
+
+
+def _inside_cylinder(x, base, axis, radius, height):
+    rel = x - base
+    z = dot(rel, axis)
+    r = rel - z * axis
+    return (z > 0) & (z < height) & (dot(r, r) < radius * radius)
+
+
+def _cap_connections(x, target, base, axis, radius, height, eta, distant):
+    out = []
+    for cap_point, cap_normal in ((base, -axis), (base + height * axis, axis)):
+        if distant:
+            c = plane_direction(x, target, cap_point, cap_normal, eta)
+        else:
+            c = plane_point(x, target, cap_point, cap_normal, eta)
+        rel = c.p - cap_point
+        on_disc = dot(rel, rel) < radius * radius
+        ok = c.valid & on_disc
+        out.append(c._replace(valid=ok, G=jnp.where(ok, c.G, 0.0)))
+    return out
+
+
+def cylinder_point(x, y, base, axis, radius, height, eta) -> Connection:
+    """Refracted connections from x inside a capped cylinder to a point light at y.
+
+    **Arguments:** `x` (3,) inside; `y` (3,) outside; `base` (3,), unit `axis` (3,),
+    `radius` (), `height` () of the cylinder (as `Cylinders`); `eta` () =
+    n_inside / n_outside.
+
+    **Returns:** a `Connection` whose fields have a leading axis of 3: through the
+    side, the bottom cap and the top cap. Light can reach x through more than one of
+    them; each valid one is a separate contribution (sum them). Caps: `plane_point`
+    on the cap's plane, valid where p lies on the disc. Side: a 2-D Newton solve
+    (`_cylinder_side`) from the straight line's exit point; valid where it converged
+    to a Snell point on the side between the caps. Where the side holds several
+    stationary points only the one Newton reaches is returned.
+    """
+    p, n, inside_z = _cylinder_side(x, y, base, axis, radius, height, eta, False)
+    vo = y - p
+    d_out = normalize(vo)
+    ok = inside_z & _inside_cylinder(x, base, axis, radius, height)
+    side = _finish(x, p, n, d_out, _norm(vo), eta, ok, _point_ray(y, -d_out), _cylinder_hit(base, axis, radius))
+    return _stack([side, *_cap_connections(x, y, base, axis, radius, height, eta, False)])
+
+
+def cylinder_direction(x, light_direction, base, axis, radius, height, eta) -> Connection:
+    """As `cylinder_point` for a directional light travelling along `light_direction`
+    (unit); G dimensionless, dist_out = inf."""
+    w = light_direction
+    p, n, inside_z = _cylinder_side(x, w, base, axis, radius, height, eta, True)
+    ok = inside_z & _inside_cylinder(x, base, axis, radius, height)
+    side = _finish(x, p, n, -w, jnp.asarray(jnp.inf, x.dtype), eta, ok, _beam_ray(p, w), _cylinder_hit(base, axis, radius))
+    return _stack([side, *_cap_connections(x, w, base, axis, radius, height, eta, True)])

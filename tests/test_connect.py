@@ -144,18 +144,21 @@ def test_sphere_minimises_optical_path(distant):
     assert checked >= 12
 
 
-def _fd_tube_G_point(y, p, x, c, R, eta, h=1e-6):
+def _fd_tube_G_point(y, p, x, c, R, eta, h=1e-6, entry=None):
     """Finite-difference ray tube: perturb the emission direction at y, trace with
-    numpy (sphere entry, Snell), cut with the plane through x perpendicular to the
-    arriving ray, and divide solid angle by area."""
+    numpy (entry into the surface, Snell), cut with the plane through x perpendicular
+    to the arriving ray, and divide solid angle by area. `entry(o, w)` gives the
+    entry point and outward normal (default: the sphere c, R)."""
+    if entry is None:
+        entry = lambda o, w: (lambda q: (q, _unit(q - c)))(_np_sphere_entry(o, w, c, R))
     w0 = _unit(p - y)
     a = _unit(np.cross(w0, [0.3, 0.5, 0.8]))
     b = np.cross(w0, a)
 
     def land(u, v):
         w = _unit(w0 + u * a + v * b)
-        q = _np_sphere_entry(y, w, c, R)
-        r = _np_refract_in(w, _unit(q - c), eta)
+        q, n = entry(y, w)
+        r = _np_refract_in(w, n, eta)
         return q, r
 
     q0, r0 = land(0, 0)
@@ -267,6 +270,20 @@ def test_shadow_is_invalid_with_finite_gradients():
         out = fn(*args)
         assert not bool(out.valid) and float(out.G) == 0, fn
         assert all(np.all(np.isfinite(np.asarray(t))) for t in out._replace(dist_out=0.0)), fn
+        tangents = tuple(jnp.ones_like(jnp.asarray(a, jnp.float64)) for a in args)
+        prim = tuple(jnp.asarray(a, jnp.float64) for a in args)
+        _, jv = jax.jit(lambda p, t: jax.jvp(lambda *a: _summary(fn(*a)), p, t))(prim, tangents)
+        assert np.isfinite(float(jv)), fn
+
+
+@pytest.mark.slow
+def test_shadow_reverse_mode_gradients_are_finite():
+    c = jnp.zeros(3)
+    for fn, args in (
+        (C.sphere_point, (jnp.array([0.96, 0.0, -0.1]), jnp.array([0.0, 0.0, 1.05]), c, 1.0, 1.5)),
+        (C.sphere_direction, (jnp.array([0.96, 0.0, -0.2]), jnp.array([0.0, 0.0, -1.0]), c, 1.0, 1.5)),
+    ):
+        assert not bool(fn(*args).valid)
         g = jax.jit(jax.grad(lambda *a: _summary(fn(*a)), argnums=(0, 1, 2, 3, 4)))(*args)
         assert all(np.all(np.isfinite(np.asarray(t))) for t in g), fn
 
@@ -341,9 +358,10 @@ def test_plane_direction_closed_form():
 _JITTED = {}
 
 
-def _fd_check(fn, args, key, h=1e-6, rtol=1e-5):
-    """Forward- and reverse-mode Jacobians of (p, G, cos_out, dist_in, d_in) along a
-    random direction of every argument vs central differences."""
+def _fd_check(fn, args, key, h=1e-6, rtol=1e-5, reverse=False):
+    """The forward-mode Jacobian of (p, G, cos_out, dist_in, d_in) along a random
+    direction of every argument vs central differences; with `reverse`, the
+    reverse-mode Jacobian must agree with it too."""
 
     def outs(*a):
         c = fn(*a)
@@ -352,21 +370,22 @@ def _fd_check(fn, args, key, h=1e-6, rtol=1e-5):
     prim = [jnp.asarray(a, jnp.float64) for a in args]
     argnums = tuple(range(len(prim)))
     if fn not in _JITTED:
-        _JITTED[fn] = (jax.jit(outs), jax.jit(jax.jacfwd(outs, argnums=argnums)), jax.jit(jax.jacrev(outs, argnums=argnums)))
-    f, jacf, jacr = _JITTED[fn]
-    assert bool(jax.jit(fn)(*prim).valid)
-    Jf, Jr = jacf(*prim), jacr(*prim)
+        _JITTED[fn] = (jax.jit(outs), jax.jit(jax.jacfwd(outs, argnums=argnums)))
+    f, jacf = _JITTED[fn]
+    Jf = jacf(*prim)
+    Jr = jax.jit(jax.jacrev(outs, argnums=argnums))(*prim) if reverse else None
     rng = np.random.default_rng(key)
     for i in argnums:
         t = rng.normal(size=np.shape(prim[i]))
         jf = np.asarray(Jf[i]).reshape(9, -1) @ t.reshape(-1)
-        jr = np.asarray(Jr[i]).reshape(9, -1) @ t.reshape(-1)
         up = [a + h * t if j == i else a for j, a in enumerate(prim)]
         dn = [a - h * t if j == i else a for j, a in enumerate(prim)]
         fd = (np.asarray(f(*up)) - np.asarray(f(*dn))) / (2 * h)
         scale = np.abs(fd) + 1e-3 * np.max(np.abs(fd)) + 1e-8
         assert np.all(np.abs(jf - fd) <= rtol * scale + 1e-7), (i, jf, fd)
-        np.testing.assert_allclose(jr, jf, rtol=1e-8, atol=1e-10)
+        if reverse:
+            jr = np.asarray(Jr[i]).reshape(9, -1) @ t.reshape(-1)
+            np.testing.assert_allclose(jr, jf, rtol=1e-8, atol=1e-10)
 
 
 def _sphere_direction_unit(x, w, c, R, eta):
@@ -381,25 +400,42 @@ def _plane_direction_unit(x, w, q, n, eta):
     return C.plane_direction(x, w / jnp.linalg.norm(w), q, n / jnp.linalg.norm(n), eta)
 
 
-@pytest.mark.parametrize("eta", [1.33, 0.8])
-def test_gradients_sphere(eta):
+def _grad_cases(eta):
     x = jnp.array([0.2, -0.3, 0.1])
-    y = jnp.array([2.0, 1.2, -0.7])
     c = jnp.array([0.05, 0.02, -0.03])
-    _fd_check(C.sphere_point, (x, y, c, jnp.asarray(1.1), jnp.asarray(eta)), 0)
-    w = -_unit(np.array([1.0, 0.4, -0.2]))
-    _fd_check(_sphere_direction_unit, (x, jnp.asarray(w), c, jnp.asarray(1.1), jnp.asarray(eta)), 1)
-
-
-@pytest.mark.parametrize("eta", [1.33, 0.8])
-def test_gradients_plane(eta):
-    x = jnp.array([0.2, -0.3, -0.4])
-    y = jnp.array([1.5, 0.7, 1.1])
+    xp = jnp.array([0.2, -0.3, -0.4])
     pt = jnp.array([0.1, 0.0, 0.05])
     nrm = jnp.asarray(_unit(np.array([0.1, -0.05, 1.0])))
-    _fd_check(_plane_point_unit, (x, y, pt, nrm, jnp.asarray(eta)), 2)
-    w = jnp.asarray(_unit(np.array([-0.3, 0.2, -1.0])))
-    _fd_check(_plane_direction_unit, (x, w, pt, nrm, jnp.asarray(eta)), 3)
+    return {
+        "sphere_point": (C.sphere_point, (x, jnp.array([2.0, 1.2, -0.7]), c, 1.1, eta)),
+        "sphere_direction": (_sphere_direction_unit, (x, jnp.asarray(-_unit(np.array([1.0, 0.4, -0.2]))), c, 1.1, eta)),
+        "plane_point": (_plane_point_unit, (xp, jnp.array([1.5, 0.7, 1.1]), pt, nrm, eta)),
+        "plane_direction": (_plane_direction_unit, (xp, jnp.asarray(_unit(np.array([-0.3, 0.2, -1.0]))), pt, nrm, eta)),
+    }
+
+
+@pytest.mark.parametrize("name", ["sphere_point", "sphere_direction", "plane_point", "plane_direction"])
+def test_gradients_forward(name):
+    fn, args = _grad_cases(1.33)[name]
+    _fd_check(fn, args, key=len(name))
+
+
+def test_gradient_reverse_sphere_point():
+    """jax.grad of a scalar of every field against the forward-mode Jacobian."""
+    fn, args = _grad_cases(1.33)["sphere_point"]
+    prim = [jnp.asarray(a, jnp.float64) for a in args]
+    gr = jax.jit(jax.grad(lambda *a: _summary(fn(*a)), argnums=(0, 1, 2, 3, 4)))(*prim)
+    gf = jax.jit(jax.jacfwd(lambda *a: _summary(fn(*a)), argnums=(0, 1, 2, 3, 4)))(*prim)
+    for a, b in zip(gr, gf):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("eta", [1.33, 0.8])
+@pytest.mark.parametrize("name", ["sphere_point", "sphere_direction", "plane_point", "plane_direction"])
+def test_gradients_forward_and_reverse(name, eta):
+    fn, args = _grad_cases(eta)[name]
+    _fd_check(fn, args, key=len(name) + 1, reverse=True)
 
 
 def test_area_factor_and_render_scale():
@@ -412,3 +448,172 @@ def test_area_factor_and_render_scale():
     np.testing.assert_allclose(C.area_factor(conn, jnp.asarray(tilted)), conn.G * np.dot(tilted, -np.asarray(conn.d_out)), rtol=1e-12)
     assert float(C.area_factor(conn, -n_y)) == 0
     np.testing.assert_allclose(C.render_scale(1.33), 1 / 1.33**2)
+
+
+# -- capped cylinder -------------------------------------------------------------------
+def _cylinder_configs(n, seed):
+    rng = np.random.default_rng(seed)
+    axis = _unit(rng.normal(size=(n, 3)))
+    base = rng.normal(size=(n, 3)) * 0.3
+    R = rng.uniform(0.5, 1.5, n)
+    h = rng.uniform(0.5, 3.0, n)
+    u = _unit(np.cross(axis, rng.normal(size=(n, 3))))
+    x = base + axis * (h * rng.uniform(0.02, 0.98, n))[:, None] + u * (R * rng.uniform(0, 0.98, n))[:, None]
+    far = rng.uniform(1.5, 6.0, n) * np.maximum(R, h)
+    y = base + axis * (h / 2)[:, None] + _unit(rng.normal(size=(n, 3))) * far[:, None]
+    eta = rng.choice(ETAS, n)
+    return x, y, base, axis, R, h, eta
+
+
+cylinder_point = jax.jit(jax.vmap(C.cylinder_point))
+
+
+def _np_cylinder_side_entry(base, axis, R):
+    def entry(o, w):
+        rel = o - base
+        op = rel - rel @ axis * axis
+        dp = w - w @ axis * axis
+        A, B, Cc = dp @ dp, op @ dp, op @ op - R * R
+        t = (-B - np.sqrt(B * B - A * Cc)) / A
+        q = o + t * w
+        r = q - base
+        return q, _unit(r - r @ axis * axis)
+
+    return entry
+
+
+def test_cylinder_point_snell_parts_and_G():
+    x, y, base, axis, R, h, eta = _cylinder_configs(NB, seed=20)
+    conn = cylinder_point(x, y, base, axis, R, h, eta)
+    v = np.asarray(conn.valid)
+    assert v[:, 0].mean() > 0.4 and v[:, 1:].any(1).mean() > 0.3
+    for part in range(3):
+        vp = v[:, part]
+        sub = jax.tree_util.tree_map(lambda a: a[vp, part], conn)
+        p = np.asarray(sub.p)
+        rel = p - base[vp]
+        z = np.sum(rel * axis[vp], -1)
+        rad = np.linalg.norm(rel - z[:, None] * axis[vp], axis=-1)
+        if part == 0:
+            np.testing.assert_allclose(rad, R[vp], rtol=1e-12)
+            assert np.all((z > 0) & (z < h[vp]))
+            nfn = lambda p: _unit((p - base[vp]) - np.sum((p - base[vp]) * axis[vp], -1, keepdims=True) * axis[vp])
+        else:
+            np.testing.assert_allclose(z, 0 if part == 1 else h[vp], atol=1e-12)
+            assert np.all(rad < R[vp])
+            nfn = lambda p, s=(-1 if part == 1 else 1): s * axis[vp]
+        _check_snell(sub, x[vp], y[vp], eta[vp], False, nfn)
+    # the side's G against a finite-difference ray tube traced in numpy
+    checked = 0
+    for k in np.nonzero(v[:, 0] & (eta != 1))[0][:15]:
+        ent = _np_cylinder_side_entry(base[k], axis[k], R[k])
+        G_fd, miss = _fd_tube_G_point(y[k], np.asarray(conn.p[k, 0]), x[k], None, None, eta[k], entry=ent)
+        assert miss < 1e-9
+        np.testing.assert_allclose(float(conn.G[k, 0]), G_fd, rtol=1e-5)
+        checked += 1
+    assert checked == 15
+    # eta = 1: exactly one part carries the straight line, with G = 1 / r^2
+    c1 = cylinder_point(x, y, base, axis, R, h, np.ones(NB))
+    assert np.all(np.asarray(c1.valid).sum(1) == 1)
+    np.testing.assert_allclose(np.asarray(c1.G).sum(1), 1 / np.sum((y - x) ** 2, -1), rtol=1e-9)
+
+
+def test_cylinder_side_stationarises_optical_path():
+    """Where the optical path over the part of the side that y sees has an interior
+    minimum (a dense grid over phi and z), the side connection is valid and there."""
+    x, y, base, axis, R, h, eta = _cylinder_configs(NB, seed=21)
+    conn = cylinder_point(x, y, base, axis, R, h, eta)
+    checked = 0
+    for k in range(40):
+        u = _unit(np.cross(axis[k], [0.3, 0.5, 0.8]))
+        v = np.cross(axis[k], u)
+        ph = np.linspace(0, 2 * np.pi, 720, endpoint=False)[:, None]
+        z = np.linspace(0, h[k], 300)[None, :]
+        n = np.cos(ph)[..., None] * u + np.sin(ph)[..., None] * v
+        P = base[k] + z[..., None] * axis[k] + R[k] * n
+        seen = np.sum(n * (y[k] - P), -1) > 0
+        L = eta[k] * np.linalg.norm(P - x[k], axis=-1) + np.linalg.norm(y[k] - P, axis=-1)
+        L = np.where(seen, L, np.inf)
+        i, j = np.unravel_index(np.argmin(L), L.shape)
+        interior = 2 < j < 297 and all(seen[(i + di) % 720, j + dj] for di in (-3, 3) for dj in (-3, 3))
+        if interior:
+            assert bool(conn.valid[k, 0]), k
+            assert np.linalg.norm(P[i, j] - np.asarray(conn.p[k, 0])) < 0.03 * max(R[k], h[k])
+            checked += 1
+    assert checked >= 10
+
+
+# -- the second refracted ray near the caustic ------------------------------------------
+# In the plane of the centre, x and y (y on the first axis, R = 1, eta = 1.5) this x
+# is reached by two refracted rays from y: the optical path over the lit arc has a
+# minimum at phi ~ 0.703 and a maximum at phi ~ 0.972 (a dense numpy scan finds them).
+_TWO = dict(x=np.array([-0.8636299891441356, 0.36667485172103725, 0.0]), y=np.array([4.695672251817916, 0.0, 0.0]), eta=1.5)
+
+
+def _stationary_phis(x, y, eta, n=400_001):
+    al = np.arccos(1 / y[0])
+    ph = np.linspace(-al, al, n)
+    P = np.stack([np.cos(ph), np.sin(ph), 0 * ph], 1)
+    L = eta * np.linalg.norm(P - x, axis=1) + np.linalg.norm(P - y, axis=1)
+    s = np.sign(np.diff(L))
+    return ph[1:-1][s[1:] != s[:-1]]
+
+
+sphere_point_all = jax.jit(C.sphere_point_all)
+
+
+def test_sphere_both_branches_near_the_caustic():
+    x, y, eta = _TWO["x"], _TWO["y"], _TWO["eta"]
+    phis = _stationary_phis(x, y, eta)
+    assert len(phis) == 2
+    c = np.zeros(3)
+    conn = sphere_point_all(x, y, c, 1.0, eta)
+    assert np.all(conn.valid)
+    got = np.arctan2(np.asarray(conn.p)[:, 1], np.asarray(conn.p)[:, 0])
+    np.testing.assert_allclose(np.sort(got), np.sort(phis), atol=1e-4)
+    for b in range(2):
+        sub = jax.tree_util.tree_map(lambda a: a[b : b + 1], conn)
+        _check_snell(sub, x[None], y[None], np.array([eta]), False, lambda p: _unit(p))
+        G_fd, miss = _fd_tube_G_point(y, np.asarray(conn.p[b]), x, c, 1.0, eta)
+        assert miss < 1e-9
+        np.testing.assert_allclose(float(conn.G[b]), G_fd, rtol=1e-5)
+    # elsewhere the maximum branch is empty: a configuration with one ray
+    one = sphere_point_all(np.array([0.3, -0.2, 0.1]), np.array([2.5, 1.0, -0.5]), c, 1.0, 1.33)
+    assert bool(one.valid[0]) and not bool(one.valid[1]) and float(one.G[1]) == 0
+
+
+@pytest.mark.slow
+def test_sphere_both_branches_monte_carlo_total():
+    """Rays from y over the whole cone of the sphere, refracted (numpy), counted where
+    they pass within eps of x: the count estimates the sum of G over both branches."""
+    x, y, eta = _TWO["x"], _TWO["y"], _TWO["eta"]
+    conn = sphere_point_all(x, y, np.zeros(3), 1.0, eta)
+    G_total = float(np.sum(conn.G))
+    rng = np.random.default_rng(30)
+    eps = 0.005
+    cos_max = np.sqrt(1 - 1 / y[0] ** 2)
+    omega = 2 * np.pi * (1 - cos_max)
+    w0 = -_unit(y)
+    a = np.array([0.0, 1.0, 0.0])
+    b = np.cross(w0, a)
+    hits, N = 0, 0
+    for _ in range(40):
+        n = 1_000_000
+        cz = 1 - rng.uniform(size=n) * (1 - cos_max)
+        sz = np.sqrt(1 - cz * cz)
+        ph = rng.uniform(size=n) * 2 * np.pi
+        w = cz[:, None] * w0 + sz[:, None] * (np.cos(ph)[:, None] * a + np.sin(ph)[:, None] * b)
+        f = y[None] * 0 + y
+        bb = np.sum(f * w, -1)
+        disc = bb * bb - (y @ y - 1)
+        ok = disc > 0
+        w, bb, disc = w[ok], bb[ok], disc[ok]
+        q = y + (-bb - np.sqrt(disc))[:, None] * w
+        r = _np_refract_in(w, q, eta)
+        t = np.sum((x - q) * r, -1)
+        closest = q + t[:, None] * r - x
+        hits += np.sum((t > 0) & (np.linalg.norm(closest, axis=-1) < eps))
+        N += n
+    G_mc = hits / N * omega / (np.pi * eps**2)
+    assert hits > 1000
+    assert abs(G_mc - G_total) < 4 * G_mc / np.sqrt(hits) + 0.02 * G_mc, (G_mc, G_total, conn.G)
