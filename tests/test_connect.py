@@ -200,8 +200,10 @@ def test_sphere_G_monte_carlo():
         (np.array([0.1, 0.6, -0.3]), np.array([-3.0, 0.2, 0.4]), 0.75),
     ]
     c, R = np.zeros(3), 1.0
-    for x, y, eta in cases:
-        conn = C.sphere_point(jnp.asarray(x), jnp.asarray(y), jnp.asarray(c), R, eta)
+    rows = lambda k: np.resize(np.array([case[k] for case in cases]), (NB,) + np.shape(cases[0][k]))
+    batch = sphere_point(rows(0), rows(1), np.zeros((NB, 3)), np.full(NB, R), rows(2))  # the batched program
+    for i, (x, y, eta) in enumerate(cases):
+        conn = jax.tree_util.tree_map(lambda a: a[i], batch)
         assert bool(conn.valid)
         G_fd, _ = _fd_tube_G_point(y, np.asarray(conn.p), x, c, R, eta)
         eps = 0.02 * R  # disc radius
@@ -248,44 +250,6 @@ def test_eta_one_is_the_straight_line():
     conn = plane_point(xp, yp, pt, nrm, np.ones(NB))
     r = np.linalg.norm(yp - xp, axis=-1)
     np.testing.assert_allclose(conn.G, 1 / r**2, rtol=1e-9)
-
-
-def _summary(conn):
-    """A scalar of every finite field, to differentiate."""
-    return jnp.sum(conn.p) + conn.G + conn.cos_out + conn.cos_in + conn.dist_in + jnp.sum(conn.d_in) + jnp.sum(conn.d_out)
-
-
-def test_shadow_is_invalid_with_finite_gradients():
-    # y just above the north pole, x near the equator at the surface: the entering rays
-    # bend towards the normal (eta > 1) and cannot reach it
-    c = jnp.zeros(3)
-    cases = (
-        (C.sphere_point, (jnp.array([0.96, 0.0, -0.1]), jnp.array([0.0, 0.0, 1.05]), c, 1.0, 1.5)),
-        (C.sphere_direction, (jnp.array([0.96, 0.0, -0.2]), jnp.array([0.0, 0.0, -1.0]), c, 1.0, 1.5)),
-        # y inside the plane's medium; a directional light under TIR (eta < 1)
-        (C.plane_point, (jnp.array([0.0, 0.0, -1.0]), jnp.array([0.0, 0.0, -2.0]), c, jnp.array([0.0, 0.0, 1.0]), 1.33)),
-        (C.plane_direction, (jnp.array([0.0, 0.0, -1.0]), jnp.asarray(_unit(np.array([0.9, 0.0, -0.1]))), c, jnp.array([0.0, 0.0, 1.0]), 0.75)),
-    )
-    for fn, args in cases:
-        out = fn(*args)
-        assert not bool(out.valid) and float(out.G) == 0, fn
-        assert all(np.all(np.isfinite(np.asarray(t))) for t in out._replace(dist_out=0.0)), fn
-        tangents = tuple(jnp.ones_like(jnp.asarray(a, jnp.float64)) for a in args)
-        prim = tuple(jnp.asarray(a, jnp.float64) for a in args)
-        _, jv = jax.jit(lambda p, t: jax.jvp(lambda *a: _summary(fn(*a)), p, t))(prim, tangents)
-        assert np.isfinite(float(jv)), fn
-
-
-@pytest.mark.slow
-def test_shadow_reverse_mode_gradients_are_finite():
-    c = jnp.zeros(3)
-    for fn, args in (
-        (C.sphere_point, (jnp.array([0.96, 0.0, -0.1]), jnp.array([0.0, 0.0, 1.05]), c, 1.0, 1.5)),
-        (C.sphere_direction, (jnp.array([0.96, 0.0, -0.2]), jnp.array([0.0, 0.0, -1.0]), c, 1.0, 1.5)),
-    ):
-        assert not bool(fn(*args).valid)
-        g = jax.jit(jax.grad(lambda *a: _summary(fn(*a)), argnums=(0, 1, 2, 3, 4)))(*args)
-        assert all(np.all(np.isfinite(np.asarray(t))) for t in g), fn
 
 
 # -- plane -----------------------------------------------------------------------------
@@ -358,34 +322,53 @@ def test_plane_direction_closed_form():
 _JITTED = {}
 
 
-def _fd_check(fn, args, key, h=1e-6, rtol=1e-5, reverse=False):
-    """The forward-mode Jacobian of (p, G, cos_out, dist_in, d_in) along a random
-    direction of every argument vs central differences; with `reverse`, the
-    reverse-mode Jacobian must agree with it too."""
+def _outs(fn):
+    """(p, G, cos_out, dist_in, d_in, valid) of a connection as one vector."""
 
     def outs(*a):
         c = fn(*a)
-        return jnp.concatenate([c.p, c.G[None], c.cos_out[None], c.dist_in[None], c.d_in])
+        return jnp.concatenate([c.p, c.G[None], c.cos_out[None], c.dist_in[None], c.d_in, c.valid[None].astype(c.G.dtype)])
 
-    prim = [jnp.asarray(a, jnp.float64) for a in args]
-    argnums = tuple(range(len(prim)))
+    return outs
+
+
+def _programs(fn, nargs):
+    """Compiled value, forward-mode Jacobian and reverse-mode gradient programs of
+    `fn`, compiled once per function (every eta and configuration re-uses them)."""
     if fn not in _JITTED:
-        _JITTED[fn] = (jax.jit(outs), jax.jit(jax.jacfwd(outs, argnums=argnums)))
-    f, jacf = _JITTED[fn]
+        outs = _outs(fn)
+        argnums = tuple(range(nargs))
+        wts = jnp.arange(1.0, 11.0)
+        _JITTED[fn] = (
+            jax.jit(outs),
+            jax.jit(jax.jacfwd(outs, argnums=argnums)),
+            jax.jit(jax.grad(lambda *a: jnp.sum(outs(*a) * wts), argnums=argnums)),
+        )
+    return _JITTED[fn]
+
+
+def _fd_check(fn, args, key, h=1e-6, rtol=1e-5, reverse=False):
+    """The forward-mode Jacobian of (p, G, cos_out, dist_in, d_in) along a random
+    direction of every argument vs central differences; with `reverse`, the
+    reverse-mode gradient must agree with it too."""
+    prim = [jnp.asarray(a, jnp.float64) for a in args]
+    f, jacf, gradr = _programs(fn, len(prim))
+    assert float(f(*prim)[-1]) == 1  # valid
     Jf = jacf(*prim)
-    Jr = jax.jit(jax.jacrev(outs, argnums=argnums))(*prim) if reverse else None
     rng = np.random.default_rng(key)
-    for i in argnums:
+    for i in range(len(prim)):
         t = rng.normal(size=np.shape(prim[i]))
-        jf = np.asarray(Jf[i]).reshape(9, -1) @ t.reshape(-1)
+        jf = (np.asarray(Jf[i]).reshape(10, -1) @ t.reshape(-1))[:9]
         up = [a + h * t if j == i else a for j, a in enumerate(prim)]
         dn = [a - h * t if j == i else a for j, a in enumerate(prim)]
-        fd = (np.asarray(f(*up)) - np.asarray(f(*dn))) / (2 * h)
+        fd = ((np.asarray(f(*up)) - np.asarray(f(*dn))) / (2 * h))[:9]
         scale = np.abs(fd) + 1e-3 * np.max(np.abs(fd)) + 1e-8
         assert np.all(np.abs(jf - fd) <= rtol * scale + 1e-7), (i, jf, fd)
-        if reverse:
-            jr = np.asarray(Jr[i]).reshape(9, -1) @ t.reshape(-1)
-            np.testing.assert_allclose(jr, jf, rtol=1e-8, atol=1e-10)
+    if reverse:
+        gr = gradr(*prim)
+        for i in range(len(prim)):
+            expect = np.tensordot(np.arange(1.0, 11.0), np.asarray(Jf[i]), axes=1)
+            np.testing.assert_allclose(np.asarray(gr[i]), expect, rtol=1e-8, atol=1e-10)
 
 
 def _sphere_direction_unit(x, w, c, R, eta):
@@ -400,42 +383,94 @@ def _plane_direction_unit(x, w, q, n, eta):
     return C.plane_direction(x, w / jnp.linalg.norm(w), q, n / jnp.linalg.norm(n), eta)
 
 
+def _cylinder_side_point(x, y, base, axis, R, h, eta):
+    return jax.tree_util.tree_map(lambda a: a[0], C.cylinder_point(x, y, base, axis / jnp.linalg.norm(axis), R, h, eta))
+
+
+def _cylinder_top_direction(x, w, base, axis, R, h, eta):
+    conn = C.cylinder_direction(x, w / jnp.linalg.norm(w), base, axis / jnp.linalg.norm(axis), R, h, eta)
+    return jax.tree_util.tree_map(lambda a: a[2], conn)
+
+
+def _cylinder_side_direction(x, w, base, axis, R, h, eta):
+    conn = C.cylinder_direction(x, w / jnp.linalg.norm(w), base, axis / jnp.linalg.norm(axis), R, h, eta)
+    return jax.tree_util.tree_map(lambda a: a[0], conn)
+
+
+_Z = jnp.array([0.0, 0.0, 1.0])
+
+
 def _grad_cases(eta):
+    """name -> (function, a lit configuration, one in shadow with the same shapes)."""
     x = jnp.array([0.2, -0.3, 0.1])
     c = jnp.array([0.05, 0.02, -0.03])
     xp = jnp.array([0.2, -0.3, -0.4])
     pt = jnp.array([0.1, 0.0, 0.05])
     nrm = jnp.asarray(_unit(np.array([0.1, -0.05, 1.0])))
+    o = jnp.zeros(3)
+    ax = jnp.asarray(_unit(np.array([0.1, 0.2, 1.0])))
+    xc = jnp.array([0.1, 0.2, 0.8])
     return {
-        "sphere_point": (C.sphere_point, (x, jnp.array([2.0, 1.2, -0.7]), c, 1.1, eta)),
-        "sphere_direction": (_sphere_direction_unit, (x, jnp.asarray(-_unit(np.array([1.0, 0.4, -0.2]))), c, 1.1, eta)),
-        "plane_point": (_plane_point_unit, (xp, jnp.array([1.5, 0.7, 1.1]), pt, nrm, eta)),
-        "plane_direction": (_plane_direction_unit, (xp, jnp.asarray(_unit(np.array([-0.3, 0.2, -1.0]))), pt, nrm, eta)),
+        # shadow: y over the north pole, x near the equator at the surface (eta > 1
+        # bends the entering rays towards the normal)
+        "sphere_point": (C.sphere_point, (x, jnp.array([2.0, 1.2, -0.7]), c, 1.1, eta),
+                         (jnp.array([0.96, 0.0, -0.1]), jnp.array([0.0, 0.0, 1.05]), o, 1.0, 1.5)),
+        "sphere_direction": (_sphere_direction_unit, (x, jnp.asarray(-_unit(np.array([1.0, 0.4, -0.2]))), c, 1.1, eta),
+                             (jnp.array([0.96, 0.0, -0.2]), -_Z, o, 1.0, 1.5)),
+        # shadow: y inside the medium; a directional light under TIR (eta < 1)
+        "plane_point": (_plane_point_unit, (xp, jnp.array([1.5, 0.7, 1.1]), pt, nrm, eta),
+                        (-_Z, -2 * _Z, o, _Z, 1.33)),
+        "plane_direction": (_plane_direction_unit, (xp, jnp.asarray(_unit(np.array([-0.3, 0.2, -1.0]))), pt, nrm, eta),
+                            (-_Z, jnp.asarray(_unit(np.array([0.9, 0.0, -0.1]))), o, _Z, 0.75)),
+        # cylinder of radius 1, height 2 about ax; shadow: the light on the axis above
+        # the top cap cannot reach the side from x
+        "cylinder_side_point": (_cylinder_side_point, (xc, jnp.array([2.5, -1.0, 1.2]), o, ax, 1.0, 2.0, eta),
+                                (xc, 5 * _Z, o, _Z, 1.0, 2.0, 1.5)),
+        "cylinder_side_direction": (_cylinder_side_direction, (xc, jnp.asarray(_unit(np.array([-1.0, 0.3, -0.2]))), o, ax, 1.0, 2.0, eta),
+                                    (xc, -_Z, o, _Z, 1.0, 2.0, 1.5)),
+        "cylinder_top_direction": (_cylinder_top_direction, (xc, jnp.asarray(_unit(np.array([-0.3, 0.2, -1.0]))), o, ax, 1.0, 2.0, eta),
+                                   (xc, _Z, o, _Z, 1.0, 2.0, 1.5)),
     }
 
 
-@pytest.mark.parametrize("name", ["sphere_point", "sphere_direction", "plane_point", "plane_direction"])
-def test_gradients_forward(name):
-    fn, args = _grad_cases(1.33)[name]
+GRAD_NAMES = ["sphere_point", "sphere_direction", "plane_point", "plane_direction",
+              "cylinder_side_point", "cylinder_side_direction", "cylinder_top_direction"]
+
+
+# the default run keeps one configuration per solver (1-D sphere, 1-D plane, 2-D side)
+_SLOW_GRADS = ("plane_direction", "cylinder_side_direction", "cylinder_top_direction")
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in _SLOW_GRADS else n for n in GRAD_NAMES])
+def test_gradients_forward_and_shadow(name):
+    """Forward-mode derivatives vs finite differences on a lit configuration; on one in
+    shadow (same compiled program) the connection is invalid, G = 0, and every
+    derivative is finite."""
+    fn, args, shadow = _grad_cases(1.33)[name]
     _fd_check(fn, args, key=len(name))
+    f, jacf, _ = _programs(fn, len(args))
+    prim = [jnp.asarray(a, jnp.float64) for a in shadow]
+    v = np.asarray(f(*prim))
+    assert v[-1] == 0 and v[3] == 0 and np.all(np.isfinite(v)), (name, v)
+    assert all(np.all(np.isfinite(np.asarray(J))) for J in jacf(*prim)), name
 
 
 def test_gradient_reverse_sphere_point():
-    """jax.grad of a scalar of every field against the forward-mode Jacobian."""
-    fn, args = _grad_cases(1.33)["sphere_point"]
-    prim = [jnp.asarray(a, jnp.float64) for a in args]
-    gr = jax.jit(jax.grad(lambda *a: _summary(fn(*a)), argnums=(0, 1, 2, 3, 4)))(*prim)
-    gf = jax.jit(jax.jacfwd(lambda *a: _summary(fn(*a)), argnums=(0, 1, 2, 3, 4)))(*prim)
-    for a, b in zip(gr, gf):
-        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+    """Reverse mode (jax.grad) equals the forward-mode Jacobian, lit and in shadow."""
+    fn, args, shadow = _grad_cases(1.33)["sphere_point"]
+    _fd_check(fn, args, key=0, reverse=True)
+    _, _, gradr = _programs(fn, len(args))
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in gradr(*[jnp.asarray(a, jnp.float64) for a in shadow]))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("eta", [1.33, 0.8])
-@pytest.mark.parametrize("name", ["sphere_point", "sphere_direction", "plane_point", "plane_direction"])
+@pytest.mark.parametrize("name", GRAD_NAMES)
 def test_gradients_forward_and_reverse(name, eta):
-    fn, args = _grad_cases(eta)[name]
+    fn, args, shadow = _grad_cases(eta)[name]
     _fd_check(fn, args, key=len(name) + 1, reverse=True)
+    _, _, gradr = _programs(fn, len(args))
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in gradr(*[jnp.asarray(a, jnp.float64) for a in shadow]))
 
 
 def test_area_factor_and_render_scale():
