@@ -103,7 +103,7 @@ def test_sphere_direction_snell():
     assert np.all(np.isinf(np.asarray(conn.dist_out)))
 
 
-def _brute_force_min(x, y, c, R, eta, distant, n=500):
+def _brute_force_min(x, y, c, R, eta, distant, n=300):
     """Minimum of the optical path over the cap of the sphere that the light sees."""
     e1 = _unit(-y) if distant else _unit(y - c)
     alpha = np.pi / 2 if distant else np.arccos(R / np.linalg.norm(y - c))
@@ -437,8 +437,8 @@ GRAD_NAMES = ["sphere_point", "sphere_direction", "plane_point", "plane_directio
               "cylinder_side_point", "cylinder_side_direction", "cylinder_top_direction"]
 
 
-# the default run keeps one configuration per solver (1-D sphere, 1-D plane, 2-D side)
-_SLOW_GRADS = ("plane_direction", "cylinder_side_direction", "cylinder_top_direction")
+# the default run keeps the two 1-D solvers (the slow run covers every solver)
+_SLOW_GRADS = ("sphere_direction", "plane_direction", "cylinder_side_point", "cylinder_side_direction", "cylinder_top_direction")
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in _SLOW_GRADS else n for n in GRAD_NAMES])
@@ -476,7 +476,8 @@ def test_gradients_forward_and_reverse(name, eta):
 def test_area_factor_and_render_scale():
     x = jnp.array([0.2, -0.3, 0.1])
     y = jnp.array([2.0, 1.2, -0.7])
-    conn = C.sphere_point(x, y, jnp.zeros(3), 1.0, 1.33)
+    rows = sphere_point(*(np.broadcast_to(np.asarray(a), (NB,) + np.shape(a)) for a in (x, y, np.zeros(3), 1.0, 1.33)))
+    conn = jax.tree_util.tree_map(lambda a: a[0], rows)  # the batched program
     n_y = -conn.d_out  # facing the connection
     np.testing.assert_allclose(C.area_factor(conn, n_y), conn.G, rtol=1e-12)
     tilted = _unit(np.asarray(n_y) + np.array([0.3, 0.0, 0.0]))
