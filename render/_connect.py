@@ -480,7 +480,9 @@ def _cylinder_side(x, target, base, axis, radius, height, eta, distant):
     """Refraction point on the side of a capped cylinder: a 2-D stationary point of
     the optical path over (R phi, z), by Newton's method with the Hessian (a step
     along -gradient where the Hessian is not positive definite; steps capped at
-    R/2), from the point where the straight line x -> light leaves the side."""
+    R/2), from the point where the straight line x -> light leaves the side and from
+    the side's line facing the light; the converged end is kept (the shorter optical
+    path if both converge)."""
     u, v = onb(axis)
 
     def point(q, prm):
@@ -513,7 +515,12 @@ def _cylinder_side(x, target, base, axis, radius, height, eta, distant):
     p0 = x + t1 * d0 - base
     r0 = p0 - dot(p0, axis) * axis
     q0 = jnp.stack([radius * jnp.arctan2(dot(r0, v), dot(r0, u)), jnp.clip(dot(p0, axis), 0.0, height)])
-    q0 = jax.lax.stop_gradient(q0)
+    # second start: the side's line facing the light, halfway up from x towards it
+    toward = -target if distant else target - base
+    rt = toward - dot(toward, axis) * axis
+    z_light = dot(rel, axis) if distant else jnp.clip(dot(toward, axis), 0.0, height)
+    q1 = jnp.stack([radius * jnp.arctan2(dot(rt, v), dot(rt, u)), 0.5 * (dot(rel, axis) + z_light)])
+    starts = jax.lax.stop_gradient(jnp.stack([q0, q1]))
 
     def step(q, prm):
         g = grad(q, prm)
@@ -529,7 +536,19 @@ def _cylinder_side(x, target, base, axis, radius, height, eta, distant):
         cap = 0.5 * radius
         return q + dq * jnp.where(size > cap, cap / jnp.where(size > cap, size, 1), 1.0)
 
-    q_star = jax.lax.fori_loop(0, N_NEWTON, body, q0)
+    ends = jax.vmap(lambda q: jax.lax.fori_loop(0, N_NEWTON, body, q))(starts)
+
+    def quality(q):
+        """(converged on the side where the light sees it, optical path)."""
+        pt, nq = point(q, prm_s)
+        g = grad(q, prm_s)
+        d_out = -prm_s[6] if distant else normalize(prm_s[6] - pt)
+        good = (_norm(g) < _tol(x.dtype)) & (q[1] > 0) & (q[1] < height) & (dot(nq, d_out) > 0)
+        return good, path(q, prm_s)
+
+    good, L = jax.vmap(quality)(ends)
+    pick = jnp.where(good[0] & good[1], jnp.where(L[1] < L[0], 1, 0), jnp.where(good[0], 0, jnp.where(good[1], 1, 0)))
+    q_star = jax.lax.stop_gradient(ends[pick])
     # one Newton step with gradients on: the implicit-function derivative
     g = grad(q_star, prm)
     H = hess(q_star, prm)
@@ -574,9 +593,9 @@ def cylinder_point(x, y, base, axis, radius, height, eta) -> Connection:
     side, the bottom cap and the top cap. Light can reach x through more than one of
     them; each valid one is a separate contribution (sum them). Caps: `plane_point`
     on the cap's plane, valid where p lies on the disc. Side: a 2-D Newton solve
-    (`_cylinder_side`) from the straight line's exit point; valid where it converged
-    to a Snell point on the side between the caps. Where the side holds several
-    stationary points only the one Newton reaches is returned.
+    (`_cylinder_side`) from two starts; valid where it converged to a Snell point on
+    the side between the caps. Where the side holds several stationary points only
+    one is returned.
     """
     p, n, inside_z = _cylinder_side(x, y, base, axis, radius, height, eta, False)
     vo = y - p
