@@ -269,9 +269,8 @@ def _plane_G_closed_form(hx, hy, D, eta):
     lateral distance D: with rho(theta_y) = hy tan(theta_y) + hx tan(theta_x),
     sin(theta_y) = eta sin(theta_x), dA_perp = rho drho dpsi cos(theta_x) and
     d omega = sin(theta_y) dtheta_y dpsi, so G = sin / (rho cos_x drho/dtheta_y)."""
-    lo, hi = 0.0, np.pi / 2 * (1 if eta >= 1 else 1)
-    sin_max = min(1.0, eta)
-    hi = np.arcsin(sin_max) if eta < 1 else np.pi / 2
+    lo = 0.0
+    hi = np.arcsin(eta) if eta < 1 else np.pi / 2  # theta_y beyond arcsin(eta) cannot enter
 
     def rho(ty):
         tx = np.arcsin(np.sin(ty) / eta)
@@ -639,8 +638,7 @@ def test_sphere_both_branches_monte_carlo_total():
         sz = np.sqrt(1 - cz * cz)
         ph = rng.uniform(size=n) * 2 * np.pi
         w = cz[:, None] * w0 + sz[:, None] * (np.cos(ph)[:, None] * a + np.sin(ph)[:, None] * b)
-        f = y[None] * 0 + y
-        bb = np.sum(f * w, -1)
+        bb = np.sum(y * w, -1)  # the sphere: centre 0, radius 1
         disc = bb * bb - (y @ y - 1)
         ok = disc > 0
         w, bb, disc = w[ok], bb[ok], disc[ok]
