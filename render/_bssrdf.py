@@ -20,9 +20,12 @@ is connected through the point where the straight line towards it leaves the obj
 and the light leg is attenuated over the refraction-corrected length s_i'.
 
 Irradiance at x_i is shadowed; when the object sits inside glass, shadow rays pass the
-dielectric interfaces weighted by their Fresnel transmittance (not refracted: the
-shadow ray keeps its direction, and every unrefracted light direction is evaluated on
-the lower-index side of its interface), see `_lights.transmittance`.
+dielectric interfaces weighted by their Fresnel transmittance. They are not refracted:
+the straight direction is taken as the light's direction in the light's own medium, and
+every interface on the way, the object's own boundary included, is evaluated at the
+angle the refracted ray would have there (Snell's invariant n sin(theta) carried from
+the light's medium, `_lights.snell_cos`): exact for a flat wall, an approximation
+through curved glass (see `_lights.transmittance_to_light`).
 
 Sampling uses stop-gradient coefficients for both the sample positions and their pdf
 (rule (a), formula sheet sec. 3.4), so derivatives flow through R_d, S^(1) and F_t only.
@@ -39,7 +42,7 @@ import dipole
 
 from . import _media
 from ._geometry import all_hits, dot, inside_media, layout, lookup, normalize, slot_normal
-from ._lights import lower_side_eta, n_random_lights, sample_lights, transmittance
+from ._lights import n_random_lights, sample_lights, snell_cos, transmittance_to_light
 from ._sampling import onb, uniform
 from ._scene import Scene
 
@@ -75,24 +78,34 @@ def _outside_media(scene: Scene, p, slot):
 
 
 def _light_transmittance(scene, table, p, wi, dist, slot, inside, light):
+    """(transmittance (3,) from the light to p, index of the light's medium)."""
     if scene.structure.has("dielectric"):
-        return transmittance(scene, table, p, wi, dist, slot, jnp.asarray(False), inside, light)
+        return transmittance_to_light(scene, table, p, wi, dist, slot, jnp.asarray(False), inside, light)
     from ._lights import visible
 
-    return jnp.where(visible(scene, p, wi, dist, slot, jnp.asarray(False), light), 1.0, 0.0) * jnp.ones(3, p.dtype)
+    n_light, _ = _media.current(table, inside)  # nothing on the way changes the medium
+    vis = visible(scene, p, wi, dist, slot, jnp.asarray(False), light)
+    return jnp.where(vis, 1.0, 0.0) * jnp.ones(3, p.dtype), n_light
+
+
+def _entry_fresnel(cos_light, n_light, n_out, ior):
+    """F_t of the object's boundary for light arriving along the straight shadow ray:
+    evaluated at the angle the ray has in the medium outside (index n_out) when its
+    direction in the light's medium (n_light) is the straight one (`snell_cos`)."""
+    cos_out, exists = snell_cos(cos_light, n_light, n_out)
+    return jnp.where(exists, dipole.fresnel_transmittance(cos_out, ior / n_out), 0.0)
 
 
 def irradiance_in(scene: Scene, table, x, n, slot, ior, u):
     """E_t(x) (3,): irradiance at x on `slot` transmitted through its boundary."""
     ins = _outside_media(scene, x, slot)
     n_out, _ = _media.current(table, ins)
-    eta = ior / n_out
     ls = sample_lights(scene, x, n, u)
     if ls.wi.shape[0] == 0:
         return jnp.zeros(3, x.dtype)
     cos = dot(ls.wi, n[None, :])
-    ft = dipole.fresnel_transmittance(jnp.maximum(cos, 0), lower_side_eta(eta))
-    T = jax.vmap(lambda w, d, li: _light_transmittance(scene, table, x, w, d, slot, ins, li))(ls.wi, ls.dist, ls.light)
+    T, n_light = jax.vmap(lambda w, d, li: _light_transmittance(scene, table, x, w, d, slot, ins, li))(ls.wi, ls.dist, ls.light)
+    ft = _entry_fresnel(jnp.maximum(cos, 0), n_light, n_out, ior)
     lit = (cos > 0)[:, None]
     return jnp.sum(jnp.where(lit, ls.li * (cos * ft)[:, None] * T, 0.0), axis=0)
 
@@ -163,16 +176,48 @@ def diffusion(scene: Scene, table, ev, seed, pid):
 
 def single(scene: Scene, table, ev, seed, pid):
     """J01 single scattering S^(1) along the refracted view ray, `single_samples` samples
-    (default `sss_samples`)."""
+    (default `sss_samples`).
+
+    Each leg has its own boundary: the view leg leaves through x_o into the medium the
+    camera path arrived in (eta_o = ior / n_out, at the path's true angle, F_t(cos_o,
+    eta_o)); the light leg enters at x_i from the medium around x_i (index n_i), its
+    angles following from the straight shadow ray (`_lights.snell_cos`).
+
+    The radiance factor. Radiance is not rescaled by n^2 at interfaces: what a path
+    carries is the basic radiance B = L / n^2, which is conserved along a ray up to
+    Fresnel and absorption, in the units of the medium the lights are in (their own
+    radiance; for lights in air B = L there, and the camera reads B). Single scattering
+    inside the object (index n_m = ior), written in B (divide the radiative transfer
+    equation by n_m^2, which is constant inside), is
+
+        B_m(x_o, -w_t) = int ds sigma_s e^(-sigma_t s) int p(w' . -w_t) B_in(w') dw',
+
+    w' the refracted light direction inside, B_in = F_t,i T B_light (the light's B,
+    times the interfaces on the way). The light is sampled per solid angle dw of its
+    direction in its own medium (index n_l): the straight shadow direction. Across
+    parallel interfaces n^2 cos(theta) dw is the same in every layer (etendue), so
+    dw' = (n_l / n_m)^2 cos_i / cos_t dw, with cos_i the light's cosine in its medium and
+    cos_t the refracted one inside. The estimator therefore carries
+
+        (n_l / n_m)^2 cos_i / cos_t  [= cos_i / (cos_t ior^2) for lights in air],
+
+    and leaving through x_o multiplies by F_t,o only: B passes the boundary, and the
+    camera path carries it on. The n^2 of the media around the object (glass at x_i
+    and x_o) cancel. (Writing the factor as (n_out / ior)^2 at x_o instead gives the
+    physical radiance L in the glass around x_o, n_glass^2 B, which the path then hands
+    unchanged to a camera in air: 2.25x too bright for milk inside glass.) For an object
+    in air both forms agree.
+    """
     dt = scene.dtype
     lay = layout(scene.structure)
     N = scene.settings.single_samples or scene.settings.sss_samples
     K = n_random_lights(scene)
     mi, sa, ss, g, ior, mm = _material(scene, ev.slot)
     n_out, _ = _media.current(table, ev.inside)
-    eta = ior / n_out
+    eta = ior / n_out  # the view leg's boundary (the camera path arrives refracted)
     cos_o = jnp.clip(dot(ev.wo, ev.n), 0, 1)
     _, cos_t, _ = dipole.fresnel_dielectric(cos_o, eta)
+    ft_o = dipole.fresnel_transmittance(cos_o, eta)
     w_t = normalize(-ev.wo / eta + (cos_o / eta - cos_t) * ev.n)  # refracted view ray, inwards
     sigma_t = sa + ss
     sa_sg, ss_sg, _, _ = _sampling_coeffs(scene, mi, n_out)
@@ -206,19 +251,20 @@ def single(scene: Scene, table, ev, seed, pid):
             t_ex = jnp.where(leaves, t_raw, 0.0)
             x_i = x + t_ex * wl
             n_i = slot_normal(scene, x_i, ev.slot, jnp.where(use0, p0[ev.slot], p1[ev.slot]))
-            cos_i = jnp.clip(dot(wl, n_i), 0, 1)
+            cos_i = jnp.clip(dot(wl, n_i), 0, 1)  # the straight ray: the light's own direction
             ins_i = _outside_media(scene, x_i, ev.slot)
             n_out_i, _ = _media.current(table, ins_i)
-            eta_i = lower_side_eta(ior / n_out_i)  # the light leg is not refracted either
-            _, cos_ti, _ = dipole.fresnel_dielectric(cos_i, eta_i)
-            w_in = normalize(-wl / eta_i + (cos_i / eta_i - cos_ti) * n_i)  # refracted light, inwards
+            T, n_l = _light_transmittance(scene, table, x_i, wl, dist - t_ex, ev.slot, ins_i, lid)
+            eta_l = ior / n_l
+            cos_ti, enters = snell_cos(cos_i, n_l, ior)  # the refracted light inside
+            w_in = normalize(-wl / eta_l + (cos_i / eta_l - cos_ti) * n_i)  # refracted light, inwards
             cos_phase = dot(w_in, -w_t)
-            f = dipole.single_scattering(s_o, t_ex * mm, cos_o, cos_i, cos_phase, sa, ss, g, eta_i)
-            # J01 writes the integral per outside solid angle; radiance transport adds the
-            # Jacobian of refraction at x_i and the n^2 law at both ends:
-            # (dw'/dw) eta_i^2 / eta_o^2 = cos_i / (cos_t_i eta_o^2).
-            f = f * jnp.where(cos_ti > 0, cos_i / jnp.where(cos_ti > 0, cos_ti, 1.0), 0.0) / (eta * eta)
-            T = _light_transmittance(scene, table, x_i, wl, dist - t_ex, ev.slot, ins_i, lid)
+            ft_i = _entry_fresnel(cos_i, n_l, n_out_i, ior)
+            s_i = dipole.refracted_exit_distance(t_ex * mm, cos_i, eta_l)  # s_i' = depth / cos_ti
+            f = ss * jnp.exp(-sigma_t * (s_o + s_i)) * ft_o * ft_i * dipole.henyey_greenstein(cos_phase, g)
+            # radiance transport: dw' = (n_l / ior)^2 cos_i / cos_ti dw (see the docstring)
+            ok = enters & (cos_ti > 0)
+            f = f * jnp.where(ok, cos_i / jnp.where(ok, cos_ti, 1.0), 0.0) / (eta_l * eta_l)
             return jnp.where(leaves & (cos_i > 0), f * li * T, 0.0)
 
         L = jnp.sum(jax.vmap(light)(ls.wi, ls.dist, ls.li, ls.light), axis=0)

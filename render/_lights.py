@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import dipole
 
 from . import _media
-from ._geometry import INF, all_hits, dot, layout, nearest_hit, normalize, safe_div, slot_normal, sphere_hits
+from ._geometry import INF, all_hits, dot, inside_media, layout, nearest_hit, normalize, safe_div, slot_normal, sphere_hits
 from ._sampling import cosine_hemisphere, uniform_cone, uniform_sphere
 from ._scene import Scene
 
@@ -113,37 +113,75 @@ def sample_lights(scene: Scene, p, n, u, *, env: str = "cosine") -> LightSamples
                         jnp.concatenate(ids).astype(jnp.int32))
 
 
-def lower_side_eta(eta):
-    """The relative index for an unrefracted shadow ray: its angle is taken on the
-    lower-index side of the interface, where every angle has a refracted partner, so
-    the approximation never produces a spurious total internal reflection (Fresnel
-    transmittance is reciprocal: T(theta_1) = T(theta_2) for Snell-related angles)."""
-    return jnp.maximum(eta, 1 / eta)
+def snell_cos(cos_light, n_light, n):
+    """The cosine in a medium of index n of the ray whose direction in the light's medium
+    (index n_light) makes |cos_light| with the normal, and whether that ray exists.
 
+    Across parallel interfaces n sin(theta) is the same in every layer (Snell), so
+    sin(theta) = (n_light / n) sin(theta_light); no ray exists where that exceeds 1 (the
+    light's medium is denser than this one and the angle is past their critical angle).
+    A shadow ray is not refracted: its straight direction is taken as the direction in
+    the light's medium, and this gives the angle it would have in each medium it crosses,
+    exact for a flat wall, an approximation wherever the interfaces are curved or not
+    parallel. Finite value and gradients everywhere (double where; cos = 0 where no ray).
 
-def visible(scene: Scene, p, wi, dist, slot, inward, light):
-    """True if nothing blocks the segment from p (on shape `slot`) along wi for dist."""
-    hit = nearest_hit(scene, p, wi, slot, inward, exclude_light=light)
-    return hit.t >= dist
+    **Arguments:** `cos_light` [-] (sign ignored), `n_light` and `n` [-], indices.
 
-
-def transmittance(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inward, inside, light):
-    """Fraction of light reaching p from the light along wi, through dielectrics (3,).
-
-    Each true dielectric interface on the way multiplies by its Fresnel transmittance
-    (1 - F_r), and each medium crossed by its Beer-Lambert attenuation; any opaque or
-    translucent shape, and any other sphere light, blocks. The shadow ray is not
-    refracted: the usual approximation for lighting a translucent object inside glass;
-    each interface's transmittance is evaluated with the ray's angle on the interface's
-    lower-index side (`lower_side_eta`).
-
-    The line is intersected once with every shape; its crossings are then visited in
-    order (at most two per convex solid), so the cost is one intersection test plus a
-    short scan, whatever the number of interfaces.
+    **Returns:** `(cos_theta, exists)`, cos_theta in [0, 1].
     """
+    c = jnp.clip(jnp.abs(cos_light), 0, 1)
+    r = n_light / n
+    cos2 = 1 - r * r * (1 - c * c)
+    ok = cos2 > jnp.finfo(cos2.dtype).tiny
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, cos2, 1)), 0.0), ok
+
+
+def visible(scene: Scene, p, wi, dist, slot, inward, light, table: _media.MediaTable | None = None, inside=None):
+    """True if nothing blocks the segment from p (on shape `slot`) along wi for dist.
+
+    Every shape blocks, except the surface of a dielectric solid that is no interface
+    for the straight ray: inside a solid of higher priority (see `_media`), or with the
+    same index and the same extinction on both sides (an air cavity poking out of its
+    glass into the room). `table` and `inside` (the media around p) default to the
+    scene's media table and the solids that contain p.
+    """
+    if not scene.structure.has("dielectric"):
+        hit = nearest_hit(scene, p, wi, slot, inward, exclude_light=light)
+        return hit.t >= dist
+    if table is None:
+        table = _media.media_table(scene)
+    if inside is None:
+        inside = inside_media(scene, p)
+    cr = _crossings(scene, table, p, wi, dist, slot, inward, inside, light)
+    n_b, e_b = jax.vmap(lambda m: _media.current(table, m))(cr.before)
+    n_a, e_a = jax.vmap(lambda m: _media.current(table, m))(cr.after)
+    changes = (n_b != n_a) | jnp.any(e_b != e_a, axis=-1)
+    return ~cr.blocked & ~jnp.any(cr.on & cr.iface & changes)
+
+
+class _Crossings(NamedTuple):
+    """The dielectric surfaces a straight shadow ray crosses, each slot's two roots in a
+    row (C = 2 x slots); rows that are not a crossing have ``on`` False."""
+
+    on: jnp.ndarray  # (C,) a dielectric surface crossed between p and the light
+    t: jnp.ndarray  # (C,) distance from p (0 where not on)
+    slot: jnp.ndarray  # (C,) shape slot
+    part: jnp.ndarray  # (C,) surface part (cylinder side or cap)
+    before: jnp.ndarray  # (C, M) media on p's side of the crossing
+    after: jnp.ndarray  # (C, M) media on the light's side
+    iface: jnp.ndarray  # (C,) a true interface (not inside a higher-priority solid)
+    at_light: jnp.ndarray  # (M,) media at the light's end of the segment
+    blocked: jnp.ndarray  # () an opaque or translucent shape, or another sphere light, on the way
+
+
+def _crossings(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inward, inside, light) -> _Crossings:
+    """Intersect the segment once with every shape and say, for every crossing, which
+    media lie on either side. The media on p's side of a crossing are `inside` toggled
+    by the crossings nearer to p (a parity count per medium), so no sorting or sequential
+    scan is needed."""
     lay = layout(scene.structure)
     S = lay.n_slots
-    dt = p.dtype
+    M = lay.n_media
     t0, t1, p0, p1 = all_hits(scene, p, wi)
     slots = jnp.arange(S)
     is_last = slots == slot
@@ -160,32 +198,65 @@ def transmittance(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inw
         lt = jnp.where(lt0 > 0, lt0, lt1)
         others = jnp.arange(lt.shape[0]) != light
         blocked = blocked | jnp.any(others & (lt > 0) & (lt < dist))
-    key = jnp.where(on_path & diel, ts, INF)
-    order = jnp.argsort(key)
-    medium_of = jnp.asarray(lay.medium)
+    on = on_path & diel
+    t = jnp.where(on, ts, 0.0)
+    med = jnp.asarray(lay.medium, jnp.int32)[ids] if S else jnp.zeros((0,), jnp.int32)
+    crossed = on[:, None] & (med[:, None] == jnp.arange(M, dtype=jnp.int32)[None, :])  # (C, M)
+    nearer = on[None, :] & (t[None, :] < t[:, None])  # [j, k]: crossing k lies between p and j
+    flips = jnp.sum(nearer[:, :, None] & crossed[None, :, :], axis=1) % 2 == 1  # (C, M)
+    before = inside[None, :] ^ flips
+    after = before ^ crossed
+    at_light = inside ^ (jnp.sum(crossed, axis=0) % 2 == 1)
+    iface = jax.vmap(lambda m, k: _media.is_interface(table, m, k))(before, med) if S else jnp.zeros((0,), bool)
+    return _Crossings(on, t, ids, parts, before, after, iface, at_light, blocked)
 
-    def cross(carry, j):
-        T, ins, t_prev = carry
-        t = key[j]
-        real = jnp.isfinite(t)
-        s = ids[j]
-        q = p + jnp.where(real, t, 0.0) * wi
-        nrm = slot_normal(scene, q, s, parts[j])
-        _, ext = _media.current(table, ins)
-        seg = jnp.where(real, t - t_prev, 0.0)
-        med = medium_of[s]
-        iface = _media.is_interface(table, ins, med)
-        n1, _ = _media.current(table, ins)
-        ins2 = _media.toggled(ins, med)
-        n2, _ = _media.current(table, ins2)
-        ft = 1 - dipole.fresnel_reflectance(jnp.abs(dot(wi, nrm)), lower_side_eta(n2 / n1))
-        T_new = T * jnp.exp(-ext * seg) * jnp.where(iface, ft, 1.0)
-        return (jnp.where(real, T_new, T), jnp.where(real, ins2, ins), jnp.where(real, t, t_prev)), None
 
+def transmittance_to_light(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inward, inside, light):
+    """(fraction of light reaching p from the light along wi through dielectrics (3,),
+    index of the medium the light is in).
+
+    Each true dielectric interface on the way multiplies by its Fresnel transmittance
+    (1 - F_r), and each medium crossed by its Beer-Lambert attenuation; any opaque or
+    translucent shape, and any other sphere light, blocks.
+
+    The shadow ray is not refracted (the usual approximation for lighting a translucent
+    object inside glass). Its straight direction is taken as the light's direction in
+    the light's own medium, and each interface's Fresnel transmittance is evaluated at
+    the angle the refracted ray would have there (`snell_cos`: Snell's invariant
+    n sin(theta) carried from the light's medium, with the angle measured against that
+    interface's own normal). For a flat wall (parallel interfaces, a distant light) this
+    is the exact transmittance; through curved glass it is an approximation. With the
+    lights in the least dense medium (air) it never gives a total internal reflection;
+    from a light inside a denser medium it does where a flat wall would.
+
+    The line is intersected once with every shape; the media on either side of each
+    crossing follow from a parity count (`_crossings`), and the optical depth from the
+    crossings' distances: sum_j t_j (ext_before_j - ext_after_j) + ext_light x dist (for
+    a light at infinity, up to the last crossing only, as if the last medium ended there).
+    """
+    lay = layout(scene.structure)
+    S = lay.n_slots
+    dt = p.dtype
+    cr = _crossings(scene, table, p, wi, dist, slot, inward, inside, light)
+    n_light, ext_light = _media.current(table, cr.at_light)
     T = jnp.ones((3,), dt)
     if S and lay.n_media:
-        (T, ins, t_last), _ = jax.lax.scan(cross, (T, inside, jnp.zeros((), dt)), order)
-        _, ext = _media.current(table, ins)
-        tail = jnp.where(jnp.isfinite(dist), dist - t_last, 0.0)
-        T = T * jnp.exp(-ext * tail)
-    return jnp.where(blocked, 0.0, T)
+        q = p[None, :] + cr.t[:, None] * wi[None, :]
+        nrm = jax.vmap(lambda x, s, k: slot_normal(scene, x, s, k))(q, cr.slot, cr.part)
+        n_b, e_b = jax.vmap(lambda m: _media.current(table, m))(cr.before)
+        n_a, e_a = jax.vmap(lambda m: _media.current(table, m))(cr.after)
+        # light arrives from the light's side (index n_a) and goes on towards p (n_b)
+        cos_a, exists = snell_cos(dot(wi[None, :], nrm), n_light, n_a)
+        ft = jnp.where(exists, dipole.fresnel_transmittance(cos_a, n_b / n_a), 0.0)
+        ft = jnp.where(cr.on & cr.iface, ft, 1.0)
+        t_last = jnp.max(cr.t)
+        tail = jnp.where(jnp.isfinite(dist), dist, t_last)
+        depth = jnp.sum(cr.t[:, None] * (e_b - e_a), axis=0) + ext_light * tail
+        T = jnp.prod(ft) * jnp.exp(-depth)
+    return jnp.where(cr.blocked, 0.0, T), n_light
+
+
+def transmittance(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inward, inside, light):
+    """Fraction of light reaching p from the light along wi, through dielectrics (3,):
+    the first part of `transmittance_to_light`."""
+    return transmittance_to_light(scene, table, p, wi, dist, slot, inward, inside, light)[0]
