@@ -10,6 +10,7 @@ Fresnel equations (Born & Wolf, Principles of Optics, sec. 1.5.2), independently
 import functools
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -161,13 +162,10 @@ def test_single_scattering_seen_from_glass_near_the_critical_angle(view, light_i
     np.testing.assert_array_less(np.abs(m - expected), 4 * e + 1e-4 * expected)
 
 
-@pytest.mark.parametrize("light", [20.0, 40.0, 70.0, 85.0])
-def test_irradiance_through_a_flat_wall_is_the_exact_stack_transmittance(light):
-    """Milk under water under glass (flat, parallel interfaces), a distant light: the
-    irradiance transmitted into the milk is E cos(theta) times the product of the
-    Fresnel transmittances air->glass, glass->water, water->milk at the angles Snell's
-    law gives in each layer (the transmitted irradiance E_t of the dipole, at a point
-    of the milk's surface)."""
+def flat_wall(light):
+    """Milk under water under glass: planes at y = 0, 1, 2, a distant light at `light`
+    degrees. Returns (scene, a function of the scene giving the irradiance E_t that the
+    dipole sees at a point of the milk's surface)."""
     d = {"camera": {"eye": [0, 50, 0.0], "look_at": [0, 0, 0], "up": [0, 0, 1], "fov": 2, "width": 2, "height": 2},
          "lights": [{"type": "directional", "direction": (-direction(light, -1)).tolist(), "irradiance": 1.0}],
          "materials": {"milk": MILK, "glass": {"type": "dielectric", "ior": N_GLASS},
@@ -177,11 +175,47 @@ def test_irradiance_through_a_flat_wall_is_the_exact_stack_transmittance(light):
     slot = int(np.flatnonzero(layout(scene.structure).file_index == 0)[0])
     x = jnp.asarray([0.3, 0.0, -0.2], F64)
     n = jnp.asarray([0.0, 1.0, 0.0], F64)
-    E = jax.jit(lambda s: irradiance_in(s, media_table(s), x, n, slot, s.translucent.ior[0],
-                                        jnp.zeros((0, 2), F64)))(scene)
+
+    def irradiance(s):
+        return irradiance_in(s, media_table(s), x, n, slot, s.translucent.ior[0], jnp.zeros((0, 2), F64))
+
+    return scene, irradiance
+
+
+@pytest.mark.parametrize("light", [20.0, 40.0, 70.0, 85.0])
+def test_irradiance_through_a_flat_wall_is_the_exact_stack_transmittance(light):
+    """Milk under water under glass (flat, parallel interfaces), a distant light: the
+    irradiance transmitted into the milk is E cos(theta) times the product of the
+    Fresnel transmittances air->glass, glass->water, water->milk at the angles Snell's
+    law gives in each layer (the transmitted irradiance E_t of the dipole, at a point
+    of the milk's surface)."""
+    scene, irradiance = flat_wall(light)
+    E = jax.jit(irradiance)(scene)
     t = math.radians(light)
     expected = math.cos(t) * stack_t(math.sin(t), [1.0, N_GLASS, N_WATER, N_MILK])
     np.testing.assert_allclose(np.asarray(E), expected, rtol=1e-9)
+
+
+def test_irradiance_through_a_flat_wall_has_the_closed_form_derivatives():
+    """d E_t / d(index of glass, water, milk) at 70 degrees (forward mode) against
+    central differences of the closed form."""
+    scene, irradiance = flat_wall(70.0)
+    assert np.allclose(np.asarray(scene.dielectric.ior), [N_GLASS, N_WATER])
+
+    def e_of(iors):
+        s = eqx.tree_at(lambda s: (s.dielectric.ior, s.translucent.ior), scene, (iors[:2], iors[2:]))
+        return irradiance(s)[0]
+
+    iors = jnp.asarray([N_GLASS, N_WATER, N_MILK], F64)
+    J = np.asarray(jax.jit(jax.jacfwd(e_of))(iors))
+    t = math.radians(70.0)
+
+    def closed(v):
+        return math.cos(t) * stack_t(math.sin(t), [1.0, *v])
+
+    h = 1e-6
+    fd = [(closed(np.asarray(iors) + h * e) - closed(np.asarray(iors) - h * e)) / (2 * h) for e in np.eye(3)]
+    np.testing.assert_allclose(J, fd, rtol=1e-5, atol=1e-9)
 
 
 def test_index_matched_cavity_poking_out_of_its_glass_casts_no_shadow():
