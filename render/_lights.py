@@ -152,10 +152,17 @@ def visible(scene: Scene, p, wi, dist, slot, inward, light, table: _media.MediaT
         table = _media.media_table(scene)
     if inside is None:
         inside = inside_media(scene, p)
+    if layout(scene.structure).n_media == 1:  # one solid in the room: it is matched or not
+        cr = _crossings(scene, table, p, wi, dist, slot, inward, inside, light, states=False)
+        matched = (table.ior[0] == 1) & jnp.all(table.extinction[0] == 0)
+        return ~cr.blocked & ~(jnp.any(cr.on) & ~matched)
     cr = _crossings(scene, table, p, wi, dist, slot, inward, inside, light)
-    n_b, e_b = jax.vmap(lambda m: _media.current(table, m))(cr.before)
-    n_a, e_a = jax.vmap(lambda m: _media.current(table, m))(cr.after)
-    changes = (n_b != n_a) | jnp.any(e_b != e_a, axis=-1)
+    # at a true interface the solid's own medium is the current one on its inside; the
+    # other side's is the current one of the remaining media
+    own = jnp.clip(jnp.asarray(layout(scene.structure).medium, jnp.int32)[cr.slot], 0, None)
+    others = cr.before & (jnp.arange(cr.before.shape[1])[None, :] != own[:, None])
+    n_o, e_o = jax.vmap(lambda m: _media.current(table, m))(others)
+    changes = (table.ior[own] != n_o) | jnp.any(table.extinction[own] != e_o, axis=-1)
     return ~cr.blocked & ~jnp.any(cr.on & cr.iface & changes)
 
 
@@ -174,11 +181,13 @@ class _Crossings(NamedTuple):
     blocked: jnp.ndarray  # () an opaque or translucent shape, or another sphere light, on the way
 
 
-def _crossings(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inward, inside, light) -> _Crossings:
+def _crossings(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inward, inside, light,
+               states: bool = True) -> _Crossings:
     """Intersect the segment once with every shape and say, for every crossing, which
     media lie on either side. The media on p's side of a crossing are `inside` toggled
     by the crossings nearer to p (a parity count per medium), so no sorting or sequential
-    scan is needed."""
+    scan is needed. With ``states=False`` only `on`, `t`, `slot`, `part` and `blocked`
+    are filled in (the rest are None)."""
     lay = layout(scene.structure)
     S = lay.n_slots
     M = lay.n_media
@@ -200,6 +209,8 @@ def _crossings(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inward
         blocked = blocked | jnp.any(others & (lt > 0) & (lt < dist))
     on = on_path & diel
     t = jnp.where(on, ts, 0.0)
+    if not states:
+        return _Crossings(on, t, ids, parts, None, None, None, None, blocked)
     med = jnp.asarray(lay.medium, jnp.int32)[ids] if S else jnp.zeros((0,), jnp.int32)
     crossed = on[:, None] & (med[:, None] == jnp.arange(M, dtype=jnp.int32)[None, :])  # (C, M)
     nearer = on[None, :] & (t[None, :] < t[:, None])  # [j, k]: crossing k lies between p and j

@@ -252,3 +252,22 @@ def test_index_matched_cavity_poking_out_of_its_glass_casts_no_shadow():
     band = (xs > -6.2) & (xs < -5.1)
     np.testing.assert_allclose(inside[band][:, 18:22], lit, rtol=1e-6)  # lit without the protrusion
     np.testing.assert_allclose(poking, inside, rtol=0, atol=1e-9)
+
+
+def test_an_index_one_solid_in_the_room_casts_no_shadow_and_glass_does():
+    """A lone dielectric sphere over a diffuse floor, lit from straight above, the floor
+    under it seen from the side (below the sphere): with index 1 and no absorption the
+    sphere is no interface, and that floor is lit as everywhere (albedo / pi * E); with
+    index 1.5 it lies in the Whitted model's black shadow."""
+
+    def ball(ior):
+        d = {"camera": {"eye": [5.0, 1.5, 2.0], "look_at": [5.0, 0, 0], "up": [0, 1.0, 0], "fov": 4.0, "width": 8,
+                        "height": 8},
+             "lights": [{"type": "directional", "direction": [0, -1.0, 0], "irradiance": 1.0}],
+             "materials": {"floor": {"type": "diffuse", "albedo": 0.5}, "ball": {"type": "dielectric", "ior": ior}},
+             "shapes": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
+                        {"type": "sphere", "center": [5.0, 3.0, 0], "radius": 1.0, "material": "ball"}]}
+        return render.scene_from_dict(d, dtype=F64, spp=1)
+
+    np.testing.assert_allclose(np.asarray(render.render(ball(1.0))), 0.5 / math.pi, rtol=1e-9)
+    assert np.all(np.asarray(render.render(ball(1.5))) == 0)
