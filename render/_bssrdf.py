@@ -104,7 +104,8 @@ def irradiance_in(scene: Scene, table, x, n, slot, ior, u):
     if ls.wi.shape[0] == 0:
         return jnp.zeros(3, x.dtype)
     cos = dot(ls.wi, n[None, :])
-    T, n_light = jax.vmap(lambda w, d, li: _light_transmittance(scene, table, x, w, d, slot, ins, li))(ls.wi, ls.dist, ls.light)
+    T, n_light = jax.vmap(lambda w, d, li: _light_transmittance(scene, table, x, w, d, slot, ins, li))(
+        ls.wi, ls.dist, ls.light)
     ft = _entry_fresnel(jnp.maximum(cos, 0), n_light, n_out, ior)
     lit = (cos > 0)[:, None]
     return jnp.sum(jnp.where(lit, ls.li * (cos * ft)[:, None] * T, 0.0), axis=0)

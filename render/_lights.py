@@ -18,7 +18,8 @@ import jax.numpy as jnp
 import dipole
 
 from . import _media
-from ._geometry import INF, all_hits, dot, inside_media, layout, nearest_hit, normalize, safe_div, slot_normal, sphere_hits
+from ._geometry import (INF, all_hits, dot, inside_media, layout, nearest_hit, normalize, safe_div, slot_normal,
+                        sphere_hits)
 from ._sampling import cosine_hemisphere, uniform_cone, uniform_sphere
 from ._scene import Scene
 

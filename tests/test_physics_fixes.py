@@ -78,9 +78,9 @@ COVERS = {
 @functools.lru_cache(maxsize=None)
 def single_image(cover, view, light, fov=2.0, dist=50.0):
     """The single-scattering view (16x16, 4 spp x 32 samples) of the milk under `cover`,
-    the camera `dist` from the origin at `view` degrees on the +x side, a directional light (irradiance 1) at
-    `light` degrees on the -x side; returns the per-channel mean over the pixels and its
-    standard error (the pixels are independent)."""
+    the camera `dist` from the origin at `view` degrees on the +x side, a directional
+    light (irradiance 1) at `light` degrees on the -x side; returns the per-channel mean
+    over the pixels and its standard error (the pixels are independent)."""
     shape, ior = COVERS[cover]
     d = {"camera": {"eye": (dist * direction(view, 1)).tolist(), "look_at": [0, 0, 0], "up": [0, 0, 1], "fov": fov,
                     "width": 16, "height": 16},
