@@ -28,6 +28,6 @@ DIPOLE_VS_VOLPATH = {
     "milk_sphere": ModelError(0.058, -0.020),
     "skim_vs_whole": ModelError(0.089, -0.029),
     "marble_scales": ModelError(0.197, -0.058),
-    "milk_in_glass_sphere": ModelError(0.198, +0.042),
-    "glass_of_milk": ModelError(0.174, -0.115),
+    "milk_in_glass_sphere": ModelError(0.131, -0.012),
+    "glass_of_milk": ModelError(0.209, -0.135),
 }
