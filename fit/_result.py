@@ -60,6 +60,7 @@ class StageInfo:
     loss: float
     time_s: float
     round: int = 0  # 0: the stage's first solve; k: its k-th re-solve with sampling re-frozen
+    stop: str = ""  # why the solve stopped, in words
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +110,24 @@ class FitResult:
     solver: str
     loss: str
     scene: Any = dataclasses.field(repr=False, default=None)
+    budget: Any = None  # fit._uncertainty.ErrorBudget of the standard errors (None: not computed)
+    steps: tuple = ()  # fit.StepInfo of every least-squares step, all solves in order
+    undetermined: float = 0.3  # threshold of `undetermined_directions` (relative standard error)
+
+    def undetermined_directions(self) -> list[tuple[float, str]]:
+        """(relative standard error, description) of every eigen-direction of the
+        covariance the image leaves undetermined (error above `undetermined`)."""
+        from ._determination import undetermined_directions
+
+        return undetermined_directions(self.covariance, self.param_names, self.undetermined)
+
+    def determination(self) -> str:
+        """The correlation matrix and, per material and channel, what the image fixes
+        (sigma_a and sigma_s' together and separately), in words."""
+        from ._determination import correlation_table, determination_lines
+
+        return "\n".join(correlation_table(self.covariance, self.param_names)
+                         + determination_lines(self.covariance, self.param_names, self.undetermined))
 
     @property
     def correlation(self) -> np.ndarray:
@@ -129,13 +148,22 @@ class FitResult:
         if self.exposure is not None:
             cells = "  ".join(f"{v:.5g} +- {e:.2g}" for v, e in zip(self.exposure, self.exposure_err))
             lines.append(f"exposure per target: {cells}")
-        verdict = "converged" if self.success else f"NOT converged: {self.result}"
+        und = self.undetermined_directions()
+        if self.success:
+            verdict = "converged" if not und else f"converged, but {len(und)} direction(s) undetermined (see below)"
+        else:
+            verdict = f"NOT converged: {self.result}"
         rounds = sum(1 for st in self.stages if st.round)
         solves = f" in {len(self.stages)} solves (sampling re-frozen {rounds}x)" if rounds else ""
         lines.append(f"solver {self.solver} ({self.loss} loss): {verdict} after {self.num_steps} steps{solves}; "
                      f"loss {self.loss_history[0]:.4g} -> {self.loss_history[-1]:.4g}; "
                      f"relative RMSE {', '.join(f'{r:.4f}' for r in self.rel_rmse)}")
+        if self.stages and self.stages[-1].stop:
+            lines.append(f"stopped: {self.stages[-1].stop}")
         lines.append(f"time {self.time_s:.1f} s (compilation included), {self.step_time_s:.3f} s per step")
+        if self.budget is not None:
+            lines += self.budget.lines()
+        lines.append(self.determination())
         return "\n".join(lines)
 
     def as_dict(self) -> dict[str, Any]:
@@ -158,6 +186,8 @@ class FitResult:
             "rel_rmse": self.rel_rmse.tolist(),
             "time_s": self.time_s,
             "step_time_s": self.step_time_s,
+            "error_budget": None if self.budget is None else self.budget.as_dict(),
+            "undetermined": [{"error": e, "direction": d} for e, d in self.undetermined_directions()],
         }
 
 

@@ -8,12 +8,14 @@ Solvers (``solver=``):
 - ``"bfgs"``: `optimistix.BFGS` on the scalar loss sum rho(r), for the robust losses
   ``loss="huber"`` / ``"cauchy"`` (``loss_scale`` in relative-residual units).
 
-The two least-squares solvers differentiate `residuals` in forward mode (jax.linearize,
-one jvp per unknown to materialise the Jacobian). Each stage is one call of
-`optx.least_squares(..., throw=False)` (or `optx.minimise`) inside one `eqx.filter_jit`,
-so a second fit of the same scene structure and image size compiles nothing. The loss of
-every step is recorded through the solvers' `verbose` hook (a `jax.debug.callback`,
-ordered), since optimistix returns no history.
+The two least-squares solvers run Optimistix's own search and descent one step at a time
+from the host (`fit._lm`), on a Jacobian materialised by one forward-mode pass
+(`jax.jacfwd`) whose tangents go through the render's chunk loop with the primal: the
+memory is that of a forward render plus the residuals x unknowns matrix, not the
+linearisation of the whole image. The evaluation is one `eqx.filter_jit`, so a second
+fit of the same scene structure and image size compiles nothing. BFGS is one call of
+`optx.minimise(..., throw=False)`; its losses are recorded through the solver's
+`verbose` hook (a `jax.debug.callback`, ordered), since optimistix returns no history.
 """
 
 from __future__ import annotations
@@ -35,7 +37,10 @@ from render._metrics import block_average
 
 from ._errors import FitError
 from ._params import apply_params, check_materials, initial_params, param_names
-from ._residuals import LOSSES, FitArgs, model_images, residuals, scalar_loss
+from ._lm import StepInfo, residuals_and_jacobian, solve as lm_solve
+from ._residuals import LOSSES, FitArgs, model_images, scalar_loss
+from ._uncertainty import estimate as estimate_uncertainty
+from ._determination import UNDETERMINED
 from ._result import FitResult, MaterialFit, StageInfo
 from ._targets import check_mask, check_target, read_mask, read_target
 
@@ -104,25 +109,16 @@ def make_solver(name: str, rtol: float, atol: float):
     raise FitError(f"unknown solver {name!r}; expected one of {', '.join(SOLVERS)}")
 
 
-def _flat_jacobian(jac_tree, n: int) -> jax.Array:
-    return jnp.concatenate([x.reshape(n, -1) for x in jax.tree_util.tree_leaves(jac_tree)], axis=1)
-
-
 @eqx.filter_jit
-def _solve(solver, y0, args: FitArgs, max_steps: int, loss: str, loss_scale: float):
-    """One stage: the solve, then the residuals, Jacobian (N, P) and model images at the
-    solution."""
-    if isinstance(solver, optx.AbstractLeastSquaresSolver):
-        sol = optx.least_squares(residuals, solver, y0, args, max_steps=max_steps, throw=False)
-        # the state holds the residual and the linearisation at the last accepted point,
-        # which is the returned value
-        res = sol.state.f_info.residual
-        jac = sol.state.f_info.jac.as_matrix()
-    else:
-        sol = optx.minimise(scalar_loss, solver, y0, (args, loss, loss_scale), max_steps=max_steps, throw=False)
-        res = residuals(sol.value, args)
-        jac = _flat_jacobian(jax.jacfwd(residuals)(sol.value, args), res.shape[0])
-    return sol.value, sol.result, sol.stats["num_steps"], res, jac, model_images(sol.value, args)
+def _solve_minimise(solver, y0, args: FitArgs, max_steps: int, loss: str, loss_scale: float):
+    """A BFGS stage: the solve, then the residuals, Jacobian (N, P) and model images at
+    the solution."""
+    sol = optx.minimise(scalar_loss, solver, y0, (args, loss, loss_scale), max_steps=max_steps, throw=False)
+    res, jac = residuals_and_jacobian(sol.value, args)
+    return sol.value, sol.result, sol.stats["num_steps"], res, jac
+
+
+_images = eqx.filter_jit(model_images)
 
 
 # --- inputs ----------------------------------------------------------------------------------
@@ -250,6 +246,11 @@ def fit_materials(
     progress: Callable[[int, float, float], None] | None = None,
     resample: int = 2,
     resample_tol: float = 1e-3,
+    on_step: Callable[[StepInfo], None] | None = None,
+    noise_tol: float = 0.02,
+    jacobian_keys: int = 4,
+    target_noise: float | None = None,
+    undetermined: float = UNDETERMINED,
 ) -> FitResult:
     """Fit sigma_a and sigma_s (RGB, 1/mm) of translucent `materials` so that renders of
     `scene` match `targets`.
@@ -275,8 +276,16 @@ def fit_materials(
     - `key`: the fixed `jax.random` key of every render (default: each scene's seed).
     - `max_steps`, `rtol`, `atol`: solver limits (tolerances on the log-parameters and
       on the relative residuals, optimistix's Cauchy termination).
-    - `progress`: called on the host after every step with (step, trial loss, accepted
-      loss).
+    - `progress`: called on the host after every step with (step, trial loss, loss of
+      the point the step started from).
+    - `on_step`: called on the host after every least-squares step with its
+      `StepInfo` (trial loss, the loss it is compared with, step norm, damping, accepted
+      or not; ``info.line()`` formats it). Not called by BFGS.
+    - `noise_tol`: the least-squares solves stop once the Gauss-Newton step (or the
+      last accepted step) changes the loss by less than `noise_tol` x the residual
+      variance, i.e. moves the solution by less than sqrt(2 noise_tol) standard errors
+      (0.2 by default): beyond that the solver would fit the noise of the fixed-key
+      render. They also stop when the trust region collapses (see `fit._lm`).
     - `resample`, `resample_tol`: every solve renders with its BSSRDF sampling frozen at
       the parameters it starts from (`render.Scene.with_frozen_sampling`), which makes
       the fixed-key residuals smooth in the unknowns. The samples then follow the start,
@@ -284,10 +293,19 @@ def fit_materials(
       the solution, up to `resample` more times, until no log-parameter moves by more
       than `resample_tol`. Each round is one more `StageInfo` (its `round` counts).
 
-    **Returns:** a `FitResult`. Standard errors come from the Gauss-Newton Hessian of the
-    last stage, (J^T J)^-1 times the residual variance, propagated from the
-    log-parameters to 1/mm (delta method: err(sigma) = sigma err(log sigma)); n counts the
-    residuals inside the mask that depend on the unknowns or are not zero.
+    - `jacobian_keys`: at the solution the residuals and Jacobian are evaluated with this
+      many other keys; the standard errors then include the fit's own render noise and
+      the Jacobian's (`fit._uncertainty`). 0: the fixed-key formula s^2 (J^T J)^-1,
+      which ignores both.
+    - `target_noise`: the target's per-pixel noise (standard deviation) as a fraction of
+      its mean over the mask; default: estimated from the residual.
+    - `undetermined`: a direction of the log-parameters whose standard error exceeds
+      this (0.3 = 30%) is reported as undetermined, and the fit is not called
+      converged without saying so (`FitResult.determination`).
+
+    **Returns:** a `FitResult`. Standard errors (log-parameters, propagated to 1/mm by
+    the delta method: err(sigma) = sigma err(log sigma)) are those of the last stage;
+    n counts the residuals inside the mask that depend on the unknowns or are not zero.
 
     **Raises:** `FitError` (a ValueError) for bad targets, masks, materials or options;
     `render.ImageError` for unreadable image files.
@@ -314,6 +332,13 @@ def fit_materials(
     for s in scenes:
         if not isinstance(s, Scene):
             raise FitError(f"expected a render.Scene, got {type(s).__name__}")
+    if not (isinstance(jacobian_keys, int) and jacobian_keys >= 0):
+        raise FitError(f"jacobian_keys must be a non-negative integer, got {jacobian_keys!r}")
+    if target_noise is not None and not (isinstance(target_noise, (int, float)) and target_noise > 0):
+        raise FitError(f"target_noise must be a positive number (per-pixel noise as a fraction of the target's "
+                       f"mean), got {target_noise!r}")
+    if not (isinstance(noise_tol, (int, float)) and noise_tol >= 0):
+        raise FitError(f"noise_tol must be a non-negative number, got {noise_tol!r}")
     if not (isinstance(resample, int) and resample >= 0):
         raise FitError(f"resample must be a non-negative integer, got {resample!r}")
     names = check_materials(scenes[0], materials)
@@ -334,6 +359,7 @@ def fit_materials(
     y = initial_params(scenes[0], names, len(tgts), fit_exposure, init)
     sol_obj = make_solver(solver, rtol, atol)
     losses, stage_of, trials, infos = [], [], [], []
+    all_steps: list[StepInfo] = []
     last = None
     runs = [(si, 0) for si in range(len(stages))]
     i_run = 0
@@ -344,33 +370,69 @@ def fit_materials(
         s_scenes, s_tgts, s_masks = _stage_inputs(scenes, tgts, masks, stage, tnames)
         s_scenes = _freeze_sampling(s_scenes, y, names)
         args = _make_args(s_scenes, keys, s_tgts, s_masks, names, fit_exposure)
-        rec = _Recorder(progress)
-        _RECORDERS.append(rec)
+        used_s = np.concatenate([np.repeat(m.ravel(), 3) for m in s_masks])
+
+        def n_informative(r, J, used_s=used_s):
+            return int(np.sum(used_s & (np.any(J != 0, axis=1) | (r != 0))))
+
         t0 = time.perf_counter()
         y_before = y
-        try:
-            value, result, nsteps, res, jac, imgs = _solve(sol_obj, y, args, stage.max_steps or max_steps, loss, float(loss_scale))
-            jax.block_until_ready((value, res, jac, imgs))
-            jax.effects_barrier()
-        finally:
-            _RECORDERS.remove(rec)
+        stamps = []
+        stage_index = len(infos)
+        if solver == "bfgs":
+            rec = _Recorder(progress)
+            _RECORDERS.append(rec)
+            try:
+                value, result, nsteps, res, jac = _solve_minimise(sol_obj, y, args, stage.max_steps or max_steps,
+                                                                   loss, float(loss_scale))
+                jax.block_until_ready((value, res, jac))
+                jax.effects_barrier()
+            finally:
+                _RECORDERS.remove(rec)
+            res = np.asarray(res, np.float64)
+            jac = np.asarray(jac, np.float64)
+            final_loss = float(np.sum(np.asarray(LOSSES[loss](res, float(loss_scale)))))
+            # loss after step k = the last accepted loss seen by step k + 1; the first step sees the start
+            rows = rec.rows
+            hist = ([rows[0][0]] if rows else []) + [r[1] for r in rows[1:]] + [final_loss]
+            stage_trials = [r[0] for r in rows]
+            stamps = [r[2] for r in rows]
+            ok = bool(result == optx.RESULTS.successful)
+            msg = "" if ok else optx.RESULTS[result]
+            stop = "" if ok else msg
+            nsteps = int(nsteps)
+        else:
+            def on_step_host(info: StepInfo, stage_index=stage_index):
+                stamps.append(time.perf_counter())
+                info = dataclasses.replace(info, stage=stage_index)
+                if on_step is not None:
+                    on_step(info)
+                if progress is not None:
+                    progress(len(stamps), info.loss, info.current)
+
+            out = lm_solve(sol_obj, y, args, max_steps=stage.max_steps or max_steps, rtol=rtol, atol=atol,
+                           noise_tol=noise_tol, n_informative=n_informative, on_step=on_step_host)
+            value, res, jac = out.value, out.residual, out.jacobian
+            final_loss = 0.5 * float(res @ res)
+            best = [out.start_loss]
+            for st in out.steps:
+                best.append(st.loss if st.accepted else best[-1])
+            hist = best
+            stage_trials = [st.loss for st in out.steps]
+            ok, msg, stop, nsteps = out.success, out.message, out.stop, out.num_steps
+            all_steps.extend(dataclasses.replace(st, stage=stage_index) for st in out.steps)
+        imgs = _images(value, args)
+        jax.block_until_ready(imgs)
         elapsed = time.perf_counter() - t0
         y = value
-        res = np.asarray(res, np.float64)
-        final_loss = float(np.sum(np.asarray(LOSSES[loss](res, float(loss_scale))))) if solver == "bfgs" else 0.5 * float(res @ res)
-        # loss after step k = the last accepted loss seen by step k + 1; the first step sees the start
-        rows = rec.rows
-        hist = ([rows[0][0]] if rows else []) + [r[1] for r in rows[1:]] + [final_loss]
         losses += hist
-        stage_of += [len(infos)] * len(hist)
-        trials += [r[0] for r in rows]
-        times = np.diff([r[2] for r in rows])
+        stage_of += [stage_index] * len(hist)
+        trials += stage_trials
+        times = np.diff(stamps)
         step_time = float(np.median(times)) if len(times) else float("nan")
-        ok = bool(result == optx.RESULTS.successful)
-        msg = "" if ok else optx.RESULTS[result]
         sc0 = s_scenes[0]
         infos.append(StageInfo(stage.downsample, sc0.camera.width, sc0.camera.height, sc0.settings.spp,
-                               sc0.settings.sss_samples, int(nsteps), msg, ok, final_loss, elapsed, rnd))
+                               sc0.settings.sss_samples, int(nsteps), msg, ok, final_loss, elapsed, rnd, stop))
         last = (args, res, np.asarray(jac, np.float64), imgs, s_tgts, s_masks, step_time, ok, msg)
         # the last stage again, with the sampling frozen at the new solution, until the
         # solution stops moving (`resample_tol`, in log units) or `resample` rounds are spent
@@ -385,10 +447,9 @@ def fit_materials(
     # residuals that carry information: inside the masks, and depending on the unknowns or
     # not fitted exactly (a background pixel that the model reproduces whatever the
     # parameters adds no degree of freedom to the residual variance)
-    n_used = int(np.sum(used & (np.any(jac != 0, axis=1) | (res != 0))))
-    dof = max(n_used - P, 1)
-    s2 = float(res @ res) / dof
-    cov = s2 * np.linalg.pinv(jac.T @ jac)
+    informative = used & (np.any(jac != 0, axis=1) | (res != 0))
+    cov, budget = estimate_uncertainty(y, args, res, jac, informative, s_masks, keys=jacobian_keys,
+                                       target_noise=target_noise)
     se = np.sqrt(np.maximum(np.diag(cov), 0))
     pnames = param_names(names, len(tgts) if fit_exposure else 0)
     idx = {n: i for i, n in enumerate(pnames)}
@@ -417,5 +478,6 @@ def fit_materials(
         success=ok, result=msg, num_steps=int(sum(i.num_steps for i in infos)), stages=tuple(infos),
         covariance=cov, param_names=tuple(pnames), images=images, targets=tuple(np.asarray(t, np.float32) for t in s_tgts),
         masks=tuple(s_masks), rel_rmse=rel, time_s=time.perf_counter() - t_start, step_time_s=step_time,
-        solver=solver, loss=loss, scene=fitted_scene,
+        solver=solver, loss=loss, scene=fitted_scene, budget=budget, steps=tuple(all_steps),
+        undetermined=float(undetermined),
     )
