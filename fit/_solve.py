@@ -88,7 +88,8 @@ def _host_record(trial, accepted):
         rec = _RECORDERS[-1]
         rec.rows.append((float(trial), float(accepted), time.perf_counter()))
         if rec.printer is not None:
-            rec.printer(len(rec.rows), float(trial), float(accepted))
+            # the solver's first step compares with a zero-initialised state: show the start's loss instead
+            rec.printer(len(rec.rows), float(trial), float(accepted) if len(rec.rows) > 1 else float(trial))
 
 
 def _verbose(**kw):

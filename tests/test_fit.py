@@ -400,7 +400,12 @@ def test_fit_api_smoke(milk12, skim_target12):
         hk = h[res.history_stage == k]
         assert np.all(np.diff(hk) <= 1e-6 * hk[0]) and res.stages[k].num_steps <= FAST_STEPS
     m = res.materials["milk"]
-    assert np.all(np.isfinite(m.sigma_a_err)) and np.all(m.sigma_a_err > 0) and np.all(m.sigma_s_err > 0)
+    assert np.all(m.sigma_a_err > 0) and np.all(m.sigma_s_err > 0)
+    # an infinite standard error (a direction whose Jacobian is noise only) is named as undetermined
+    und = " ".join(d for _, d in res.undetermined_directions())
+    for key, err in (("sigma_a", m.sigma_a_err), ("sigma_s", m.sigma_s_err)):
+        for c, e in zip("RGB", err):
+            assert np.isfinite(e) or f"milk {key} {c}" in und, (key, c, und)
     assert res.covariance.shape == (6, 6) and np.allclose(res.covariance, res.covariance.T)
     assert res.images[0].shape == (12, 12, 3) and np.all(np.isfinite(res.images[0]))
     np.testing.assert_allclose(np.asarray(res.scene.material_params("milk")["sigma_a"]), m.sigma_a, rtol=1e-6)

@@ -1,0 +1,36 @@
+"""Coverage of the fit's standard errors over independent target/fit seeds (slow).
+
+The case of benchmarks/fit_coverage.py: milk_sphere with skim milk at 16x16 px, fit and
+target at 16 spp x 32 sss samples x 1 light sample, independent seeds, from whole milk.
+A coefficient whose standard error is infinite (reported as undetermined) is counted
+apart. With honest standard errors 95.4% of the others lie within 2 of the truth and
+68.3% within 1. Bounds: over n >= 60 determined coefficients the binomial standard
+deviation at 95% is <= 2.8%, and the six coefficients of one fit are correlated (the
+effective n is smaller), so the test asks for >= 85% within 2 (fails for errors too
+small by 1.5x, which give ~80%) and <= 85% within 1 (fails for errors too large by 2x,
+which give ~95% within 1).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+
+
+@pytest.mark.slow
+def test_standard_errors_cover_the_truth():
+    from fit_coverage import coverage_run, rates
+
+    z, z_fixed, rows = coverage_run(20, 16, 16, 32, 16, 32, jacobian_keys=4, log=print)
+    ((r1, e1), (r2, e2)), n = rates(z)
+    ((f1, _), (f2, _)), nf = rates(z_fixed)
+    print(f"reported: {n} determined of {z.size}, |z|<1 {r1:.3f} +- {e1:.3f}, |z|<2 {r2:.3f} +- {e2:.3f}; "
+          f"fixed-key formula: |z|<1 {f1:.3f}, |z|<2 {f2:.3f}")
+    assert n >= 60, f"only {n} of {z.size} coefficients determined"
+    assert r2 >= 0.85, (r2, e2)
+    assert r1 <= 0.85, (r1, e1)
