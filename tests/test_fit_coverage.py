@@ -4,11 +4,11 @@ The case of benchmarks/fit_coverage.py: milk_sphere with skim milk at 16x16 px, 
 target at 16 spp x 32 sss samples x 1 light sample, independent seeds, from whole milk.
 A coefficient whose standard error is infinite (reported as undetermined) is counted
 apart. With honest standard errors 95.4% of the others would lie within 2 of the truth
-and 68.3% within 1. Measured (docs/fitting.md, "Coverage"): about 82% within 2 against
-63% for the fixed-key formula; the shortfall is blue, whose sigma_a and sigma_s come out
-biased low by about 2.5 standard errors (a bias, not noise: every seed has the same
-sign), which error bars cannot cover. The test guards what is reached: over >= 60
-determined coefficients (binomial sd <= 5% at 82%; the six of one fit are correlated)
+and 68.3% within 1. Measured (docs/fitting.md, "Coverage", 24 seeds): 85 +- 3% within 2
+against 69 +- 4% for the fixed-key formula; the shortfall is mostly blue, whose sigma_a
+and sigma_s come out low in nearly every seed (a bias, not noise), which error bars
+cannot cover. The test guards what is reached: over >= 60
+determined coefficients (binomial sd <= 5% at 85%; the six of one fit are correlated)
 at least 72% within 2, at least 10 points more than the fixed-key formula, and at most
 85% within 1 (errors inflated 2x would put ~95% there).
 """
