@@ -373,7 +373,7 @@ def test_sss_model_override_and_default():
 
 
 @pytest.mark.parametrize("material, over, match", [
-    (_medium(0.1, 1.0) | {"model": "walk"}, {}, r"\[materials.m\] model must be one of 'dipole', 'random_walk', got \"walk\""),
+    (_medium(0.1, 1.0) | {"model": "walk"}, {}, r"\[materials.m\] model must be one of 'dipole', 'pbd', 'random_walk', got \"walk\""),
     (_medium(0.1, 1.0) | {"model": 3}, {}, r"\[materials.m\] model must be one of"),
     (_medium([0.1, 0.0, 0.1], [1.0, 0.0, 1.0]), {}, r"\[materials.m\] a random-walk medium needs sigma_a \+ sigma_s > 0 in every channel"),
     (_medium(0.1, 1.0, g=1.0), {}, r"\[materials.m\] g must satisfy \|g\| < 1"),
@@ -389,5 +389,5 @@ def test_bad_random_walk_input_is_refused_naming_the_key(material, over, match):
 
 
 def test_bad_sss_model_override_is_refused():
-    with pytest.raises(render.SceneError, match=r"sss_model must be one of 'dipole', 'random_walk', got \"rw\""):
+    with pytest.raises(render.SceneError, match=r"sss_model must be one of 'dipole', 'pbd', 'random_walk', got \"rw\""):
         render.load_scene(os.path.join(SCENES, "milk_sphere.toml"), sss_model="rw")

@@ -186,7 +186,9 @@ def test_cli_sample_follows_the_renderers_jitter(capsys, monkeypatch):
 
     seen = []
     real = _trace.trace_ray
-    monkeypatch.setattr(_trace, "trace_ray", lambda scene, o, d, **kw: seen.append((o, d)) or real(scene, o, d, **kw))
+    spy = lambda scene, o, d, **kw: seen.append((o, d)) or real(scene, o, d, **kw)
+    monkeypatch.setattr(_trace, "trace_ray", spy)
+    monkeypatch.setattr(render, "trace_ray", spy)  # the command line takes it from the package
 
     def expected(seed):
         scene = render.load_scene(GLASS_OF_MILK, seed=seed)
