@@ -50,6 +50,12 @@ def add_overrides(p: argparse.ArgumentParser) -> None:
     g.add_argument("--sampler", choices=("independent", "stratified", "cmj"), help="pixel sample pattern (default cmj)")
     g.add_argument("--branching", choices=("random", "tree"), help="random Fresnel choice (default) or full ray tree")
     g.add_argument("--chunk-size", type=int, help="camera rays per chunk (bounds memory; default: picked from the scene, see docs/scenes.md)")
+    g.add_argument("--sss-model", choices=SSS_MODELS,
+                   help="model of every translucent material: dipole (J01 BSSRDF), pbd (photon beam diffusion) "
+                        "or random_walk (volumetric path tracing inside the boundary)")
+    g.add_argument("--transport", choices=TRANSPORTS,
+                   help="whitted (diffuse surfaces end the path with next-event estimation, default) or path "
+                        "(diffuse surfaces also sample their BSDF: caustics, interreflection)")
     g.add_argument("--resolution", type=resolution, metavar="WxH", help="override the camera's width and height")
     g.add_argument("--float64", action="store_true", help="render in double precision")
     g.add_argument("--devices", type=int, default=None,
@@ -59,6 +65,11 @@ def add_overrides(p: argparse.ArgumentParser) -> None:
                    help="do not use JAX's persistent compilation cache (default: on, in "
                         "$XDG_CACHE_HOME/glassmilk/jax; GLASSMILK_CACHE_DIR moves it, GLASSMILK_NO_CACHE=1 turns it off)")
 
+
+# the choices of --sss-model and --transport, spelled out here so that the flags are checked
+# before JAX is imported (tests/test_cli_home.py checks them against render._scene)
+SSS_MODELS = ("dipole", "pbd", "random_walk")
+TRANSPORTS = ("whitted", "path")
 
 # flag -> (render setting, smallest valid value)
 _FLAG_MINIMUM = {
@@ -82,8 +93,9 @@ def overrides(args) -> dict:
     return dict(
         spp=args.spp, seed=args.seed, max_depth=args.max_depth, light_samples=args.light_samples,
         sss_samples=args.sss_samples, single_samples=args.single_samples, sampler=args.sampler,
-        branching=args.branching, chunk_size=args.chunk_size,
+        branching=args.branching, chunk_size=args.chunk_size, transport=getattr(args, "transport", None),
         width=res[0] if res else None, height=res[1] if res else None,
+        sss_model=getattr(args, "sss_model", None),
     )
 
 

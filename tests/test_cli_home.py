@@ -371,3 +371,26 @@ def test_cache_directory_rules(monkeypatch, tmp_path):
     monkeypatch.delenv("GLASSMILK_NO_CACHE")
     assert common.cache_dir(argparse.Namespace(no_cache=True)) is None
     assert set(render_cmd.AOVS) == set(render.AOVS)  # the command line's copy (checked before JAX)
+
+
+def test_model_and_transport_flags_reach_the_scene_before_jax():
+    """--sss-model and --transport override every translucent material's model and the
+    [render] transport; their choices are the loader's (checked before JAX starts)."""
+    from glassmilk import common
+    from glassmilk.__main__ import build_parser
+    from render import _scene
+
+    assert common.SSS_MODELS == _scene.TRANSLUCENT_MODELS
+    assert common.TRANSPORTS == _scene.TRANSPORTS
+    scene = os.path.join(ROOT, "examples", "scenes", "milk_sphere.toml")
+    args = build_parser().parse_args(["render", scene, "-o", "x.png", "--sss-model", "pbd", "--transport", "path"])
+    checked = common.check_scene(args)
+    assert checked.settings.transport == "path"
+    built = render.scene_from_dict({"camera": {"eye": [0, 0, 5], "look_at": [0, 0, 0], "up": [0, 1, 0]},
+                                    "materials": {"m": {"type": "translucent", "preset": "skimmilk"}},
+                                    "shapes": [{"type": "sphere", "center": [0, 0, 0], "radius": 20, "material": "m"}]},
+                                   sss_model=common.overrides(args)["sss_model"])
+    assert [m.model for m in built.structure.materials] == ["pbd"]
+    with pytest.raises(SystemExit) as e:
+        build_parser().parse_args(["render", scene, "-o", "x.png", "--sss-model", "pdb"])
+    assert e.value.code == 2
