@@ -206,8 +206,10 @@ def test_recovers_marble_from_every_coefficient_off_by_2x():
 # 17-49% less scattering) and that the fit does not leave more error than the measured
 # coefficients do.
 MITSUBA_RECORDED = dict(
-    sigma_a=[0.0, 0.046, 0.310],
-    sigma_s_prime=[0.828, 0.675, 0.506],
+    # with the noise-floor stopping rule (fit/_lm.py); before it, 0.000 / 0.046 / 0.310 and
+    # 0.828 / 0.675 / 0.506: R and G sigma_a are undetermined by this image (the fit says so)
+    sigma_a=[0.017, 0.061, 0.310],
+    sigma_s_prime=[0.830, 0.679, 0.507],
     rel_rmse=0.1488,  # at the measured coefficients: 0.1520
 )
 
