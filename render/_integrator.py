@@ -318,15 +318,24 @@ def shade(scene: Scene, table, ev: Event, seed, pid) -> dict:
         f = jax.vmap(lambda e, q: shade_diffuse(scene, e, seed, q))
         Ld = jax.lax.cond(jnp.any(on), lambda: f(ev, pid), lambda: z)
         out["diffuse"] = jnp.where(on[:, None], ev.w * Ld, 0.0)
-    if scene.structure.has_bssrdf():
-        from ._bssrdf import shade_translucent
-
-        on = ev.kind == 2
-        f = jax.vmap(lambda e, q: shade_translucent(scene, table, e, seed, q))
-        dd, ss, E = jax.lax.cond(jnp.any(on), lambda: f(ev, pid), lambda: (z, z, z))
-        out.update(diffusion=jnp.where(on[:, None], ev.w * dd, 0.0), single=jnp.where(on[:, None], ev.w * ss, 0.0),
-                   irradiance=jnp.where(on[:, None], E, 0.0))
+    out.update(shade_bssrdf_events(scene, table, ev, seed, pid))
     return out
+
+
+def shade_bssrdf_events(scene: Scene, table, ev: Event, seed, pid) -> dict:
+    """The BSSRDF terms (diffusion, single, irradiance; each (R, 3)) of a batch of terminal
+    events at translucent surfaces (kind 2), times their weights; nothing where the scene
+    has no dipole or PBD material, and skipped when no event of the batch needs them."""
+    z = jnp.zeros((pid.shape[0], 3), scene.dtype)
+    if not scene.structure.has_bssrdf():
+        return {}
+    from ._bssrdf import shade_translucent
+
+    on = ev.kind == 2
+    f = jax.vmap(lambda e, q: shade_translucent(scene, table, e, seed, q))
+    dd, ss, E = jax.lax.cond(jnp.any(on), lambda: f(ev, pid), lambda: (z, z, z))
+    return dict(diffusion=jnp.where(on[:, None], ev.w * dd, 0.0), single=jnp.where(on[:, None], ev.w * ss, 0.0),
+                irradiance=jnp.where(on[:, None], E, 0.0))
 
 
 def radiance_components(scene: Scene, table, o, d, inside0, seed, pid) -> dict:

@@ -57,7 +57,8 @@ import jax.numpy as jnp
 
 from . import _media
 from ._geometry import INF, all_hits, dot, layout, lookup, safe_div, sphere_hits
-from ._integrator import DIM_STEP, Event, Path, _empty_event, _pick, diffuse_albedo, interact, n_steps
+from ._integrator import (DIM_STEP, Event, Path, _empty_event, _pick, diffuse_albedo, interact, n_steps,
+                          shade_bssrdf_events)
 from ._lights import n_random_lights, sample_lights, visible
 from ._sampling import cosine_hemisphere, uniform
 from ._scene import Scene
@@ -324,14 +325,7 @@ def path_components(scene: Scene, table, paths: Path, seed, pid) -> dict:
     ps, ev = trace_path(scene, table, paths, seed, pid)
     z = jnp.zeros_like(ps.Ls)
     out = {"specular": ps.Ls, "diffuse": ps.Ld, "diffusion": z, "single": z, "irradiance": z}
-    if scene.structure.has("translucent"):
-        from ._bssrdf import shade_translucent
-
-        on = ev.kind == 2
-        f = jax.vmap(lambda e, q: shade_translucent(scene, table, e, seed, q))
-        dd, ss, E = jax.lax.cond(jnp.any(on), lambda: f(ev, pid), lambda: (z, z, z))
-        out.update(diffusion=jnp.where(on[:, None], ev.w * dd, 0.0), single=jnp.where(on[:, None], ev.w * ss, 0.0),
-                   irradiance=jnp.where(on[:, None], E, 0.0))
+    out.update(shade_bssrdf_events(scene, table, ev, seed, pid))
     return out
 
 
