@@ -73,9 +73,13 @@ def cmd_fit(args) -> int:
     schedule = [Stage.parse(s.strip()) for s in args.schedule.split(",")] if args.schedule else None
     scene = common.load(args)
 
-    def progress(step, trial, accepted):
+    def on_step(info):  # LM / GN: loss, the loss it is compared with, step norm, damping, verdict
         if not args.quiet:
-            print(f"  step {step:3d}: loss {trial:.6g} (trial), {accepted:.6g} (last accepted)", file=sys.stderr)
+            print(f"  {info.line()}", file=sys.stderr)
+
+    def progress(step, trial, current):  # BFGS (LM / GN report through on_step)
+        if not args.quiet and args.solver == "bfgs":
+            print(f"  step {step}: loss {trial:.6g} (from {current:.6g})", file=sys.stderr)
 
     if not args.quiet:
         print(f"fitting {', '.join(args.material)} of {args.scene} to {len(args.target)} target(s) with {args.solver}",
@@ -84,7 +88,7 @@ def cmd_fit(args) -> int:
     res = fit_materials(scene, args.target, args.material, mask=args.mask, fit_exposure=args.exposure,
                         solver=args.solver, loss=loss, loss_scale=args.loss_scale, init=args.init,
                         schedule=schedule, max_steps=args.max_steps, rtol=args.rtol, atol=args.atol,
-                        progress=progress, resample=args.resample)
+                        on_step=on_step, progress=progress, resample=args.resample)
     elapsed = time.perf_counter() - t0
     print(res.summary())
     write_fitted_toml(args.output, res, source=args.scene)
