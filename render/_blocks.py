@@ -42,11 +42,9 @@ def resolve_devices(devices: int | None) -> int:
 
 def _prepare(scene: Scene) -> Scene:
     """The per-render preparation of `_integrator._render` (the tabulated profiles of
-    render._pbd, built once per render, where the renderer has them)."""
-    try:
-        from ._pbd import attach_tables
-    except ImportError:
-        return scene
+    render._pbd, built once per render; nothing without a PBD material)."""
+    from ._pbd import attach_tables
+
     return attach_tables(scene)
 
 

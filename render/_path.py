@@ -56,10 +56,10 @@ import jax
 import jax.numpy as jnp
 
 from . import _media
-from ._geometry import INF, all_hits, dot, layout, lookup, safe_div, sphere_hits
+from ._geometry import dot, layout, lookup, safe_div
 from ._integrator import (DIM_STEP, Event, Path, _empty_event, _pick, diffuse_albedo, interact, n_steps,
                           shade_bssrdf_events)
-from ._lights import n_random_lights, sample_lights, visible
+from ._lights import _crossings, n_random_lights, sample_lights, visible
 from ._sampling import cosine_hemisphere, uniform
 from ._scene import Scene
 
@@ -145,55 +145,21 @@ def matched_surface(scene: Scene, table: _media.MediaTable, inside, slot):
 def shadow(scene: Scene, table: _media.MediaTable, p, wi, dist, slot, inward, inside, light):
     """Light reaching p from along wi within dist (3,): 0 if any surface on the way is
     anything but an index-matched or a pass-through dielectric surface (or another sphere
-    light is in front), else the Beer-Lambert attenuation of the media crossed."""
-    lay = layout(scene.structure)
-    S = lay.n_slots
+    light is in front), else the Beer-Lambert attenuation of the media crossed. The
+    crossings and the media on either side of each come from the Whitted shadow ray's
+    `_lights._crossings`; the optical depth is summed as `transmittance_to_light` does."""
     dt = p.dtype
     if not scene.structure.has("dielectric"):
         return jnp.where(visible(scene, p, wi, dist, slot, inward, light), 1.0, 0.0) * jnp.ones(3, dt)
-    t0, t1, p0, p1 = all_hits(scene, p, wi)
-    slots = jnp.arange(S)
-    is_last = slots == slot
-    t0 = jnp.where(is_last, -INF, t0)
-    t1 = jnp.where(is_last & ~inward, -INF, t1)
-    ts = jnp.concatenate([t0, t1])
-    parts = jnp.concatenate([p0, p1])
-    ids = jnp.concatenate([slots, slots])
-    on_path = (ts > 0) & (ts < dist)
-    diel = jnp.asarray(lay.mtype)[ids] == 2
-    blocked = jnp.any(on_path & ~diel)
-    if scene.sphere_lights.radius.shape[0]:
-        lt0, lt1, _, _ = sphere_hits(p, wi, scene.sphere_lights)
-        lt = jnp.where(lt0 > 0, lt0, lt1)
-        others = jnp.arange(lt.shape[0]) != light
-        blocked = blocked | jnp.any(others & (lt > 0) & (lt < dist))
-    key = jnp.where(on_path & diel, ts, INF)
-    order = jnp.argsort(key)
-    medium_of = jnp.asarray(lay.medium)
-
-    def cross(carry, j):
-        T, ins, t_prev, stop = carry
-        t = key[j]
-        real = jnp.isfinite(t)
-        s = ids[j]
-        med = medium_of[s]
-        _, ext = _media.current(table, ins)
-        seg = jnp.where(real, t - t_prev, 0.0)
-        iface = _media.is_interface(table, ins, med)
-        ins2 = _media.toggled(ins, med)
-        n1, e1 = _media.current(table, ins)
-        n2, e2 = _media.current(table, ins2)
-        matched = (n1 == n2) & jnp.all(e1 == e2)
-        T_new = T * jnp.exp(-ext * seg)
-        stop_new = stop | (real & iface & ~matched)
-        return (jnp.where(real, T_new, T), jnp.where(real, ins2, ins), jnp.where(real, t, t_prev), stop_new), None
-
-    T = jnp.ones((3,), dt)
-    (T, ins, t_last, stop), _ = jax.lax.scan(cross, (T, inside, jnp.zeros((), dt), jnp.zeros((), bool)), order)
-    _, ext = _media.current(table, ins)
-    tail = jnp.where(jnp.isfinite(dist), dist - t_last, 0.0)
-    T = T * jnp.exp(-ext * tail)
-    return jnp.where(blocked | stop, 0.0, T)
+    cr = _crossings(scene, table, p, wi, dist, slot, inward, inside, light)
+    n_b, e_b = jax.vmap(lambda m: _media.current(table, m))(cr.before)
+    n_a, e_a = jax.vmap(lambda m: _media.current(table, m))(cr.after)
+    matched = (n_b == n_a) & jnp.all(e_b == e_a, axis=-1)
+    stop = jnp.any(cr.on & cr.iface & ~matched)
+    _, ext_light = _media.current(table, cr.at_light)
+    tail = jnp.where(jnp.isfinite(dist), dist, jnp.max(cr.t))
+    depth = jnp.sum(cr.t[:, None] * (e_b - e_a), axis=0) + ext_light * tail
+    return jnp.where(cr.blocked | stop, 0.0, jnp.exp(-depth))
 
 
 def _sample_kinds(scene: Scene):
