@@ -216,7 +216,12 @@ def setup_jax(args) -> None:
         raise UsageError(f"--devices must be >= 1, got {devices}")
     command = getattr(args, "command", None)
     want = devices if devices is not None else ((os.cpu_count() or 1) if command in ALL_DEVICES_COMMANDS else None)
-    if want and want > 1:
+    joining = distributed_request(args)
+    if joining is not None:
+        # --devices then counts this process's devices; the render uses every process's
+        _join(joining, want)
+        devices = None
+    elif want and want > 1:
         # on the CPU, one host device per core: read when jax's backend starts (first use)
         flags = os.environ.get("XLA_FLAGS", "")
         if "xla_force_host_platform_device_count" not in flags:
@@ -231,6 +236,63 @@ def setup_jax(args) -> None:
     if devices is not None and devices > len(jax.devices()):
         raise UsageError(f"--devices {devices}: only {len(jax.devices())} device(s) available")
     args.devices = len(jax.devices()) if devices is None else devices
+
+
+def distributed_request(args):
+    """What the distributed flags ask for (`glassmilk render --coordinator ...`), checked
+    in plain Python: None (one process), "cluster" (--cluster: the job's environment), or
+    (coordinator, num_processes, process_id)."""
+    coordinator = getattr(args, "coordinator", None)
+    n = getattr(args, "num_processes", None)
+    pid = getattr(args, "process_id", None)
+    cluster = getattr(args, "cluster", False)
+    given = [name for name, v in (("--coordinator", coordinator), ("--num-processes", n), ("--process-id", pid))
+             if v is not None]
+    if cluster:
+        if given:
+            raise UsageError(f"--cluster reads the job's environment: give it without {', '.join(given)}")
+        return "cluster"
+    if not given:
+        return None
+    if n is not None and n < 1:
+        raise UsageError(f"--num-processes must be >= 1, got {n}")
+    if pid is not None and pid < 0:
+        raise UsageError(f"--process-id must be >= 0 (processes count from 0), got {pid}")
+    if n is not None and pid is not None and pid >= n:
+        raise UsageError(f"--process-id must be below --num-processes ({n}): processes count from 0 to {n - 1}, "
+                         f"got {pid}")
+    if n == 1 and coordinator is None:
+        return None
+    missing = [name for name in ("--coordinator", "--num-processes", "--process-id") if name not in given]
+    if missing:
+        raise UsageError(f"give --coordinator HOST:PORT, --num-processes N and --process-id I together "
+                         f"(or --cluster); missing: {', '.join(missing)}")
+    from render._distributed import DistributedError, _check_address
+
+    try:
+        _check_address(coordinator)
+    except DistributedError as e:
+        raise UsageError(f"--coordinator: {e}") from None
+    return coordinator, n, pid
+
+
+def _join(request, cpu_devices) -> None:
+    from render._distributed import DistributedError, initialize
+
+    try:
+        if request == "cluster":
+            initialize(cpu_devices=cpu_devices)
+        else:
+            initialize(*request, cpu_devices=cpu_devices)
+    except DistributedError as e:
+        raise UsageError(str(e)) from None
+
+
+def is_main() -> bool:
+    """Whether this process prints and writes (process 0; always, without the runtime)."""
+    import jax
+
+    return jax.process_index() == 0
 
 
 def load(args):

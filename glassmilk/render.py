@@ -29,6 +29,16 @@ def register(sub) -> None:
                         "OUT_aov.exr and OUT_<view>.png (the depth PNG is scaled by its 90th percentile, "
                         "recorded in the file as glassmilk:depth_scale)")
     common.add_overrides(p)
+    g = p.add_argument_group(
+        "distributed (one image over several processes or hosts; see docs/distributed.md)")
+    g.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="process 0's address and a free port; give --num-processes and --process-id too. "
+                        "Every process runs the same command; process 0 writes the image")
+    g.add_argument("--num-processes", type=int, metavar="N", help="how many processes render the image")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process's index, 0 to N-1")
+    g.add_argument("--cluster", action="store_true",
+                   help="join the processes of the cluster's job as JAX reads its environment (SLURM, Open MPI) "
+                        "instead of --coordinator/--num-processes/--process-id")
     p.set_defaults(func=cmd_render)
 
 
@@ -163,6 +173,7 @@ class Progress:
 
 def cmd_render(args) -> int:
     common.check_flags(args)
+    common.distributed_request(args)  # the distributed flags, checked before JAX starts
     views = _views(args.aov)
     common.check_output(args.output)
     if not math.isfinite(args.exposure):
@@ -183,10 +194,13 @@ def cmd_render(args) -> int:
     _count_cache_hits()
     scene = common.load(args)
     s, cam = scene.settings, scene.camera
+    main = common.is_main()  # over several processes, process 0 prints and writes
+    if not main:
+        args.quiet = True
     if not args.quiet:
         print(f"{args.scene}: {cam.width}x{cam.height}, spp {s.spp}, max_depth {s.max_depth}, "
               f"light_samples {s.light_samples}, sss_samples {s.sss_samples}, sampler {s.sampler}, "
-              f"branching {s.branching}, {args.devices} device(s); compiling ...", file=sys.stderr)
+              f"branching {s.branching}, {args.devices} device(s){_processes()}; compiling ...", file=sys.stderr)
     progress = Progress(enabled=not args.quiet)
     import jax
 
@@ -204,6 +218,8 @@ def cmd_render(args) -> int:
 
         out["beauty"] = sum(out[k] for k in COMPONENTS)
     elapsed = time.perf_counter() - t0
+    if not main:
+        return 0
     img = out["beauty"]
     if not np.all(np.isfinite(img)):
         bad = int(np.sum(~np.isfinite(img)))
@@ -226,6 +242,13 @@ def cmd_render(args) -> int:
 
 
 _CACHE_HITS = [0]
+
+
+def _processes() -> str:
+    import jax
+
+    n = jax.process_count()
+    return f" over {n} processes" if n > 1 else ""
 
 
 def _count_cache_hits() -> None:

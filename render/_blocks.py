@@ -72,6 +72,17 @@ def _block(scene: Scene, key, start, aovs: bool, n_devices: int, ppc: int, nb: i
     return jax.tree_util.tree_map(lambda x: x.reshape(-1, x.shape[-1]), out)
 
 
+def _to_host(x):
+    """One block's output as a NumPy array on this process. Over several processes
+    (`render.distributed`) each holds its own devices' pixels: they are gathered, a
+    collective that every process makes for every block in the same order."""
+    if getattr(x, "is_fully_addressable", True):
+        return np.asarray(x)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
 class BlockRender:
     """Compile the render of `scene` for blocks of pixels; `run` renders the image.
 
@@ -81,7 +92,11 @@ class BlockRender:
     `compile_seconds`, `memory_bytes` (XLA's estimate for one block's program:
     arguments, outputs and temporaries), `n_blocks`, `pixels_per_block`, `chunk_size`
     (camera rays per chunk, the scene's or the automatic one) and `rays_per_pixel` (the
-    fewest camera rays a chunk holds: one pixel's)."""
+    fewest camera rays a chunk holds: one pixel's).
+
+    Under JAX's distributed runtime (`render.distributed.initialize`) every process
+    constructs and runs the same BlockRender; `devices` then counts the devices of every
+    process, and `run` returns the whole image on each of them."""
 
     def __init__(self, scene: Scene, key=None, *, aovs: bool = False, devices: int | None = None,
                  blocks: int = 32, compile: bool = True):
@@ -136,7 +151,7 @@ class BlockRender:
         pending = self._call(0)
         for i in range(self.n_blocks):
             nxt = self._call(i + 1) if i + 1 < self.n_blocks else None  # queued while this one is copied
-            host = jax.tree_util.tree_map(np.asarray, pending)
+            host = jax.tree_util.tree_map(_to_host, pending)
             if out is None:
                 out = jax.tree_util.tree_map(
                     lambda x: np.empty((self.n_blocks * self.pixels_per_block, x.shape[-1]), x.dtype), host)
