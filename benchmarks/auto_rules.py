@@ -1,0 +1,118 @@
+"""The measurements behind `model = "auto"` (render/_auto.py): the error of the dipole
+(with J01 single scattering) and of PBD against the random walk (exact transport) on grey
+spheres of a few reduced albedos and optical sizes, index-matched, in air and inside a
+glass shell, printed as a table.
+
+    python benchmarks/auto_rules.py [--albedos 0.5,0.8,0.95,0.99,0.999] [--sizes 1,3,10,30,100]
+                                    [--boundaries matched,air,nested] [--spp 16] [--sss-samples 16]
+                                    [--walk-spp 64] [--res 12] [--quick]
+
+The scene: a sphere of radius 1 (mm_per_unit 1), sigma_t' = SIZE (so SIZE is its radius
+in transport mean free paths), reduced albedo ALBEDO, g = 0, the same in R, G and B, lit by
+one directional light from the upper left front, black background, seen whole by a RES x
+RES camera. "matched": ior 1.0 in air (no boundary); "air": ior 1.3 in air; "nested": ior
+1.3 inside a glass sphere (ior 1.5, radius 1.1, lower priority): the medium's boundary
+has relative index 1.3/1.5.
+
+Every model renders the image with two keys; the error is the relative difference of the
+image means (model / random walk - 1) and its standard error comes from both models'
+two-key differences (the per-pixel difference of two keys estimates each pixel's variance
+without the image's spatial variation). One process, one device; the times are the median
+second render's time (the first one compiles where the structure is new): the relative cost of the models.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import render
+
+MODELS = ("dipole", "pbd", "random_walk")
+
+
+def scene_dict(albedo: float, size: float, boundary: str, model: str, res: int, spp: int, sss: int):
+    sigma_t = float(size)  # radius 1: SIZE transport mean free paths to the centre (g = 0)
+    medium = {"type": "translucent", "sigma_a": (1 - albedo) * sigma_t, "sigma_s": albedo * sigma_t, "g": 0.0,
+              "ior": 1.0 if boundary == "matched" else 1.3, "model": model}
+    shapes = [{"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "material": "m", "priority": 1}]
+    materials = {"m": medium}
+    if boundary == "nested":
+        materials["glass"] = {"type": "dielectric", "ior": 1.5}
+        shapes.append({"type": "sphere", "center": [0, 0, 0], "radius": 1.1, "material": "glass", "priority": 0})
+    return {
+        "camera": {"eye": [0, 0, 6.0], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 22, "width": res, "height": res},
+        "render": {"spp": spp, "sss_samples": sss, "light_samples": 1, "max_depth": 8},
+        "lights": [{"type": "directional", "direction": [0.5, -0.5, -1.0], "irradiance": 3.0}],
+        "materials": materials,
+        "shapes": shapes,
+    }
+
+
+def two_renders(d):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the thin-object warning is the point here
+        scene = render.scene_from_dict(d, dtype=jnp.float32)
+    out, times = [], []
+    for k in (1, 2):  # the first render compiles (once per structure): the second one is timed
+        t0 = time.perf_counter()
+        img = np.asarray(jax.block_until_ready(render.render(scene, jax.random.key(k))), np.float64)
+        times.append(time.perf_counter() - t0)
+        out.append(img)
+    return out[0], out[1], times[1]
+
+
+def mean_and_var(a, b):
+    """The mean of the two-key average image and the variance of that mean."""
+    n = a.size
+    return float(np.mean(0.5 * (a + b))), float(np.mean((a - b) ** 2) / (4 * n))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--albedos", default="0.5,0.8,0.95,0.99,0.999")
+    ap.add_argument("--sizes", default="1,3,10,30,100")
+    ap.add_argument("--boundaries", default="matched,air,nested")
+    ap.add_argument("--spp", type=int, default=16)
+    ap.add_argument("--sss-samples", type=int, default=16)
+    ap.add_argument("--walk-spp", type=int, default=64)
+    ap.add_argument("--res", type=int, default=12)
+    ap.add_argument("--quick", action="store_true", help="a smoke run: 8x8, few samples, two cells")
+    args = ap.parse_args(argv)
+    albedos = [float(x) for x in args.albedos.split(",")]
+    sizes = [float(x) for x in args.sizes.split(",")]
+    bounds = args.boundaries.split(",")
+    if args.quick:
+        albedos, sizes, bounds, args.res, args.spp, args.sss_samples, args.walk_spp = [0.99], [3.0, 30.0], ["air"], 8, 4, 4, 16
+    print(f"{args.res}x{args.res}, BSSRDFs {args.spp} spp x {args.sss_samples} sss samples, random walk {args.walk_spp} spp, "
+          f"two keys each; jax {jax.__version__} on {jax.default_backend()}, {os.cpu_count()} cores")
+    print("| boundary | reduced albedo | radius (mfp) | dipole error | PBD error | random walk mean (+- s.e.) "
+          "| t dipole (s) | t PBD (s) | t walk (s) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for b in bounds:
+        for a in albedos:
+            for s in sizes:
+                ref = two_renders(scene_dict(a, s, b, "random_walk", args.res, args.walk_spp, 1))
+                m_ref, v_ref = mean_and_var(ref[0], ref[1])
+                cells, times = [], []
+                for model in ("dipole", "pbd"):
+                    x = two_renders(scene_dict(a, s, b, model, args.res, args.spp, args.sss_samples))
+                    m, v = mean_and_var(x[0], x[1])
+                    err = m / m_ref - 1
+                    se = (m / m_ref) * math.sqrt(v / m**2 + v_ref / m_ref**2)
+                    cells.append(f"{err:+.1%} +- {se:.1%}")
+                    times.append(x[2])
+                print(f"| {b} | {a:g} | {s:g} | {cells[0]} | {cells[1]} | {m_ref:.4g} (+- {math.sqrt(v_ref) / m_ref:.1%}) "
+                      f"| {times[0]:.2f} | {times[1]:.2f} | {ref[2]:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
