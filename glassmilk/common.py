@@ -12,6 +12,7 @@ file first (plain Python), then calls `setup_jax`.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import warnings
@@ -50,9 +51,12 @@ def add_overrides(p: argparse.ArgumentParser) -> None:
     g.add_argument("--sampler", choices=("independent", "stratified", "cmj"), help="pixel sample pattern (default cmj)")
     g.add_argument("--branching", choices=("random", "tree"), help="random Fresnel choice (default) or full ray tree")
     g.add_argument("--chunk-size", type=int, help="camera rays per chunk (bounds memory; default: picked from the scene, see docs/scenes.md)")
-    g.add_argument("--sss-model", choices=SSS_MODELS,
-                   help="model of every translucent material: dipole (J01 BSSRDF), pbd (photon beam diffusion) "
-                        "or random_walk (volumetric path tracing inside the boundary)")
+    g.add_argument("--sss-model", choices=SSS_MODEL_CHOICES,
+                   help="model of every translucent material: dipole (J01 BSSRDF), pbd (photon beam diffusion), "
+                        "random_walk (volumetric path tracing inside the boundary) or auto (per material, the "
+                        "cheapest whose measured error is within --sss-tolerance)")
+    g.add_argument("--sss-tolerance", type=float, metavar="PCT",
+                   help='the error model = "auto" accepts, in percent (default 3)')
     g.add_argument("--transport", choices=TRANSPORTS,
                    help="whitted (diffuse surfaces end the path with next-event estimation, default) or path "
                         "(diffuse surfaces also sample their BSDF: caustics, interreflection)")
@@ -69,6 +73,7 @@ def add_overrides(p: argparse.ArgumentParser) -> None:
 # the choices of --sss-model and --transport, spelled out here so that the flags are checked
 # before JAX is imported (tests/test_cli_home.py checks them against render._scene)
 SSS_MODELS = ("dipole", "pbd", "random_walk")
+SSS_MODEL_CHOICES = SSS_MODELS + ("auto",)  # auto: render._auto picks one of SSS_MODELS per material
 TRANSPORTS = ("whitted", "path")
 
 # flag -> (render setting, smallest valid value)
@@ -85,6 +90,9 @@ def check_flags(args) -> None:
         value = getattr(args, key, None)
         if value is not None and value < minimum:
             raise UsageError(f"{flag} must be >= {minimum}, got {value}")
+    tol = getattr(args, "sss_tolerance", None)
+    if tol is not None and not (math.isfinite(tol) and tol > 0):
+        raise UsageError(f"--sss-tolerance must be a positive number (percent, e.g. 3), got {tol:g}")
 
 
 def overrides(args) -> dict:
@@ -95,7 +103,7 @@ def overrides(args) -> dict:
         sss_samples=args.sss_samples, single_samples=args.single_samples, sampler=args.sampler,
         branching=args.branching, chunk_size=args.chunk_size, transport=getattr(args, "transport", None),
         width=res[0] if res else None, height=res[1] if res else None,
-        sss_model=getattr(args, "sss_model", None),
+        sss_model=getattr(args, "sss_model", None), sss_tolerance=getattr(args, "sss_tolerance", None),
     )
 
 
@@ -104,8 +112,18 @@ def check_scene(args):
     imported): a bad scene fails at once. Returns `render.check_scene`'s result."""
     from render import check_scene
 
-    return check_scene(args.scene, dtype="float64" if getattr(args, "float64", False) else "float32",
-                       **overrides(args))
+    checked = check_scene(args.scene, dtype="float64" if getattr(args, "float64", False) else "float32",
+                          **overrides(args))
+    if getattr(args, "command", None) != "trace" and not getattr(args, "quiet", False):
+        print_model_choices(checked.models, sys.stderr)
+    return checked
+
+
+def print_model_choices(choices, file) -> None:
+    """One line per material whose model was chosen by model = "auto": the model and the
+    measured rule behind it (``milk: dipole (reduced albedo 0.9963, 25.5 mfp deep, ...)``)."""
+    for c in choices:
+        print(f"  model {c.line()}", file=file)
 
 
 def check_output(path: str, exts=(".exr", ".png", ".jpg", ".jpeg"), what: str = "image") -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 from . import common
 from .common import UsageError
@@ -35,7 +36,7 @@ def cmd_trace(args) -> int:
         raise UsageError(f"--threshold must be a finite number >= 0, got {args.threshold}")
     if args.plot:
         common.check_output(args.plot, exts=(".png",), what="plot")
-    common.check_scene(args)
+    checked = common.check_scene(args)
     common.setup_jax(args)
     from render import camera_sample_ray, format_tree, plot_tree, trace_ray
 
@@ -49,6 +50,7 @@ def cmd_trace(args) -> int:
     where = "centre" if args.sample is None else f"sample {args.sample}"
     print(f"{args.scene}: pixel ({x}, {y}) {where}, max_depth {scene.settings.max_depth}, "
           f"threshold {args.threshold:g}: {len(segs)} segments")
+    common.print_model_choices(checked.models, sys.stdout)  # model = "auto": which model, and why
     print(format_tree(segs, scene))
     if args.plot:
         if not common.have_matplotlib():

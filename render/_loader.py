@@ -6,6 +6,7 @@ table and key, and what was expected, before anything is traced.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 import os
@@ -22,6 +23,7 @@ import dipole
 # JAX itself are imported in the array-building step, `_build`)
 from ._scene import (
     BRANCHING,
+    MODEL_CHOICES,
     TRANSLUCENT_MODELS,
     MIS,
     SAMPLERS,
@@ -505,6 +507,8 @@ class CheckedScene(NamedTuple):
     settings: RenderSettings
     width: int
     height: int
+    # the choices of model = "auto" (render._auto.ModelChoice), one per material that asked
+    models: tuple = ()
 
 
 RESOLUTION_KEYS = ("width", "height")  # overrides of the camera's image size
@@ -516,10 +520,69 @@ def _sss_model(name, table, source, override):
     where = f"materials.{name}"
     model = table.get("model", "dipole") if override is None else override
     key = "model" if override is None else "sss_model"
-    if not isinstance(model, str) or model not in TRANSLUCENT_MODELS:
-        hint = _suggest(model, TRANSLUCENT_MODELS) if isinstance(model, str) else ""
-        _fail(source, where, f"{key} must be one of {', '.join(repr(m) for m in TRANSLUCENT_MODELS)}, got {_show(model)}{hint}")
+    if not isinstance(model, str) or model not in MODEL_CHOICES:
+        hint = _suggest(model, MODEL_CHOICES) if isinstance(model, str) else ""
+        _fail(source, where, f"{key} must be one of {', '.join(repr(m) for m in TRANSLUCENT_MODELS)}, got {_show(model)}{hint}; "
+              f"or 'auto' (the cheapest model within --sss-tolerance, docs/scenes.md)")
     return model
+
+
+def _tolerance(value) -> float:
+    """The `sss_tolerance` keyword (percent; None: the default), checked."""
+    from ._auto import DEFAULT_TOLERANCE
+
+    if value is None:
+        return DEFAULT_TOLERANCE
+    if not _is_number(value) or not math.isfinite(_as_float(value)) or not _as_float(value) > 0:
+        shown = _show(value) if isinstance(value, (int, float, str, bool, list, dict)) else repr(value)
+        raise SceneError(f"sss_tolerance must be a positive number (percent, e.g. 3 for 3 %), got {shown}")
+    return _as_float(value)
+
+
+def _nested(where: str, info: ShapeInfo, params: dict, shapes) -> bool:
+    """Whether a translucent solid shares volume with another medium (a dielectric or
+    translucent solid): milk in a glass. Non-parallel cylinders, whose overlap is not
+    cheap to decide, count as nested."""
+    for w, other, p in shapes:
+        if w == where or other.mtype not in ("dielectric", "translucent"):
+            continue
+        shared = _overlap(info.kind, params, other.kind, p)
+        if shared is None or bool(shared):
+            return True
+    return False
+
+
+def _extent(kind: str, params: dict) -> float:
+    """A solid's smallest extent, the depth the dipole's half-space must fit: a sphere's
+    radius, the smaller of a cylinder's radius and half-height, inf for a plane."""
+    if kind == "sphere":
+        return float(params["radius"])
+    if kind == "cylinder":
+        return min(float(params["radius"]), float(params["height"]) / 2)
+    return math.inf
+
+
+def _choose_auto(infos, mat_params, shapes, settings, tolerance: float, source: str):
+    """Replace the model of every material that asked for "auto" by the one the rules of
+    render._auto pick for it (its coefficients and the solids made of it)."""
+    from ._auto import choose
+
+    for k, info in enumerate(infos):
+        if info.mtype != "translucent" or info.model != "auto":
+            continue
+        params = mat_params[info.name]
+        mine = [(w, s, p) for w, s, p in shapes if s.material == info.name]
+        why = ""
+        if not np.all(np.asarray(params["sigma_a"]) + np.asarray(params["sigma_s"]) > 0):
+            why = "a channel with sigma_a + sigma_s = 0"
+        elif settings.branching == "tree":
+            why = 'branching = "tree"'
+        elif settings.transport == "path":
+            why = 'transport = "path"'
+        c = choose(info.name, params["sigma_a"], params["sigma_s"], params["g"], params["ior"], params["mm_per_unit"],
+                   [_extent(s.kind, p) for _, s, p in mine], any(_nested(w, s, p, shapes) for w, s, p in mine),
+                   tolerance, random_walk=why, single_scattering=info.single_scattering)
+        infos[k] = dataclasses.replace(info, model=c.model, choice=c)
 
 
 def _check_random_walk(name, params, settings, source):
@@ -537,15 +600,15 @@ def _check_random_walk(name, params, settings, source):
 
 
 def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None, sss_model: str | None = None,
-                    **overrides) -> Scene:
+                    sss_tolerance: float | None = None, **overrides) -> Scene:
     """Build a validated `Scene` from a dictionary with the layout of a scene file.
 
     `overrides` replace keys of the [render] table (spp, max_depth, light_samples,
     sss_samples, seed, sampler, branching, chunk_size, transport, mis) and the camera's
     `width` and `height`; None is ignored (chunk_size="auto" asks for the automatic chunk size).
     `dtype` is the floating type of every leaf (default: float64 when jax x64 is enabled,
-    else float32). `sss_model` ("dipole", "pbd" or "random_walk") replaces the `model` of every
-    translucent material. Raises `SceneError` for anything that does not follow docs/scenes.md.
+    else float32). `sss_model` ("dipole", "pbd", "random_walk" or "auto") replaces the `model` of
+    every translucent material; `sss_tolerance` (percent, default 3) is what "auto" accepts. Raises `SceneError` for anything that does not follow docs/scenes.md.
     """
     import jax
     import jax.numpy as jnp
@@ -554,18 +617,21 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None,
     # numbers are validated as float64 and again in `dtype`; overflow and underflow in
     # between are caught by those checks, not by numpy warnings
     with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
-        return _scene_from_dict(data, source, np.dtype(jax.dtypes.canonicalize_dtype(dtype)), overrides, sss_model)
+        return _scene_from_dict(data, source, np.dtype(jax.dtypes.canonicalize_dtype(dtype)), overrides, sss_model,
+                                sss_tolerance=sss_tolerance)
 
 
 def check_dict(data: dict[str, Any], *, source: str = "<dict>", dtype="float32", sss_model: str | None = None,
-               **overrides) -> CheckedScene:
+               sss_tolerance: float | None = None, **overrides) -> CheckedScene:
     """Every check of `scene_from_dict` (`dtype`: the floating type the leaves must fit,
     a NumPy name) without building the scene: plain Python and NumPy, no JAX."""
     with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
-        return _scene_from_dict(data, source, np.dtype(dtype), overrides, sss_model, build=False)
+        return _scene_from_dict(data, source, np.dtype(dtype), overrides, sss_model, build=False,
+                                sss_tolerance=sss_tolerance)
 
 
-def _scene_from_dict(data, source, dtype, overrides, sss_model=None, build=True):
+def _scene_from_dict(data, source, dtype, overrides, sss_model=None, build=True, sss_tolerance=None):
+    sss_tolerance = _tolerance(sss_tolerance)
     if not isinstance(data, dict):
         _fail(source, "", f"a scene must be a table, got {_kind_of(data)}")
     _check_keys(data, TOP_KEYS, source, "", what="top-level table")
@@ -590,7 +656,7 @@ def _scene_from_dict(data, source, dtype, overrides, sss_model=None, build=True)
         model = "dipole"
         if mtype == "translucent":
             model = _sss_model(name, table, source, sss_model)
-            if model == "random_walk":
+            if model == "random_walk":  # "auto" is decided once the shapes are read
                 _check_random_walk(name, params, settings, source)
         infos.append(MaterialInfo(name, mtype, len(mat_rows[mtype]), has_checker, ss, preset, model))
         mat_rows[mtype].append((f"materials.{name}", params))
@@ -619,6 +685,9 @@ def _scene_from_dict(data, source, dtype, overrides, sss_model=None, build=True)
         shape_rows[kind].append((f"shapes[{i}]", params))
         in_order.append((f"shapes[{i}]", info, params))
     _check_priorities(in_order, source)
+    if any(m.model == "auto" for m in infos):
+        _choose_auto(infos, {m.name: p for m, (_, p) in zip(infos, _rows_by_info(infos, mat_rows))}, in_order,
+                     settings, sss_tolerance, source)
     _warn_thin(in_order, {m.name: (m, params) for m, (_, params) in zip(infos, _rows_by_info(infos, mat_rows))}, source)
 
     env = light_rows["environment"]
@@ -628,7 +697,7 @@ def _scene_from_dict(data, source, dtype, overrides, sss_model=None, build=True)
                 for name, value in r.items():
                     if _is_number(value) or isinstance(value, np.ndarray):
                         _fits(name, value, dtype, source, where)
-        return CheckedScene(settings, cam["width"], cam["height"])
+        return CheckedScene(settings, cam["width"], cam["height"], tuple(m.choice for m in infos if m.choice is not None))
 
     import jax.numpy as jnp
 
@@ -814,6 +883,8 @@ def _warn_thin(shapes, materials, source: str) -> None:
         if info.mtype != "translucent":
             continue
         m, mp = materials[info.material]
+        if m.model == "random_walk":
+            continue  # exact transport: no half-space assumption
         if info.kind == "sphere":
             size = float(params["radius"])
         elif info.kind == "cylinder":
@@ -864,21 +935,28 @@ def _read_toml(path: str) -> dict:
         raise SceneError(f"{path}: TOML syntax error: {e}") from None
 
 
-def load_scene(path: str | os.PathLike, *, dtype=None, sss_model: str | None = None, **overrides) -> Scene:
+def load_scene(path: str | os.PathLike, *, dtype=None, sss_model: str | None = None, sss_tolerance: float | None = None,
+               **overrides) -> Scene:
     """Load and validate a TOML scene file (see docs/scenes.md).
 
     `overrides` replace [render] keys (spp, seed, max_depth, ...) and the camera's
-    resolution (``width=64, height=48``); `sss_model` ("dipole", "pbd" or "random_walk")
-    replaces the model of every translucent material. Raises `SceneError` naming the
-    file, the key and what was expected.
+    resolution (``width=64, height=48``); `sss_model` ("dipole", "pbd", "random_walk" or
+    "auto") replaces the model of every translucent material; `sss_tolerance` (percent,
+    default 3) is the error that ``model = "auto"`` accepts (the choices:
+    ``scene.structure.model_choices()``). Raises `SceneError` naming the file, the key
+    and what was expected.
     """
     path = os.fspath(path)
-    return scene_from_dict(_read_toml(path), source=path, dtype=dtype, sss_model=sss_model, **overrides)
+    return scene_from_dict(_read_toml(path), source=path, dtype=dtype, sss_model=sss_model,
+                           sss_tolerance=sss_tolerance, **overrides)
 
 
-def check_scene(path: str | os.PathLike, *, dtype="float32", sss_model: str | None = None, **overrides) -> CheckedScene:
+def check_scene(path: str | os.PathLike, *, dtype="float32", sss_model: str | None = None,
+                sss_tolerance: float | None = None, **overrides) -> CheckedScene:
     """Every check of `load_scene` (same arguments; `dtype` a NumPy name) without
     building the scene, and without importing JAX: the command line runs it first, so a
-    bad scene file's error comes at once. Returns the settings and the image size."""
+    bad scene file's error comes at once. Returns the settings, the image size and the
+    choices of ``model = "auto"``."""
     path = os.fspath(path)
-    return check_dict(_read_toml(path), source=path, dtype=dtype, sss_model=sss_model, **overrides)
+    return check_dict(_read_toml(path), source=path, dtype=dtype, sss_model=sss_model, sss_tolerance=sss_tolerance,
+                      **overrides)

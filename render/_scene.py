@@ -26,6 +26,9 @@ TRANSLUCENT_MODELS = ("dipole", "pbd", "random_walk")
 """Models of a translucent material: the J01 dipole (+ J01 single scattering), photon
 beam diffusion (tabulated multiple + single scattering, `dipole.pbd_profile`) and the
 random walk (a participating medium behind a smooth dielectric boundary, render._random_walk)."""
+MODEL_CHOICES = TRANSLUCENT_MODELS + ("auto",)
+"""What a scene file's `model` key (and `sss_model=`) may say: a model, or "auto" (the
+loader picks one per material, render._auto)."""
 TRANSPORTS = ("whitted", "path")
 MIS = ("power", "balance", "nee", "bsdf")
 
@@ -53,6 +56,10 @@ class MaterialInfo:
     # model of a translucent material (TRANSLUCENT_MODELS): "dipole" or "pbd" (a BSSRDF at
     # the surface) or "random_walk" (a participating medium behind a smooth dielectric boundary)
     model: str = "dipole"
+    # where the model was chosen by model = "auto": a render._auto.ModelChoice (the model,
+    # the measured rule behind it); outside equality and hashing, so two scenes whose
+    # materials chose the same models share their compiled program
+    choice: object = dataclasses.field(default=None, compare=False, repr=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,6 +105,13 @@ class Structure:
                 return m
         names = ", ".join(m.name for m in self.materials)
         raise ValueError(f"unknown material {name!r}; the scene has: {names}")
+
+    def model_choices(self) -> dict:
+        """{material name: render._auto.ModelChoice} for every translucent material whose
+        model was chosen by ``model = "auto"`` (or ``sss_model="auto"``): the model, the
+        medium's reduced albedo and optical size, the kind of boundary, the expected error
+        of each model and the tolerance; ``choice.line()`` is what the command line prints."""
+        return {m.name: m.choice for m in self.materials if m.choice is not None}
 
     @property
     def kinds_count(self) -> dict[str, int]:
