@@ -5,11 +5,12 @@ glass shell, printed as a table.
 
     python benchmarks/auto_rules.py [--albedos 0.5,0.8,0.95,0.99,0.999] [--sizes 1,3,10,30,100]
                                     [--boundaries matched,air,nested] [--spp 16] [--sss-samples 16]
-                                    [--walk-spp 64] [--res 12] [--quick]
+                                    [--walk-spp 64] [--res 12] [--light directional|sphere] [--quick]
 
 The scene: a sphere of radius 1 (mm_per_unit 1), sigma_t' = SIZE (so SIZE is its radius
 in transport mean free paths), reduced albedo ALBEDO, g = 0, the same in R, G and B, lit by
-one directional light from the upper left front, black background, seen whole by a RES x
+one directional light from the upper right front (--light sphere: a sphere light
+there, which the random walk's paths find by themselves), black background, seen whole by a RES x
 RES camera. "matched": ior 1.0 in air (no boundary); "air": ior 1.3 in air; "nested": ior
 1.3 inside a glass sphere (ior 1.5, radius 1.1, lower priority): the medium's boundary
 has relative index 1.3/1.5.
@@ -17,7 +18,7 @@ has relative index 1.3/1.5.
 Every model renders the image with two keys; the error is the relative difference of the
 image means (model / random walk - 1) and its standard error comes from both models'
 two-key differences (the per-pixel difference of two keys estimates each pixel's variance
-without the image's spatial variation). One process, one device; the times are the median
+without the image's spatial variation). One process, one device; the times are the
 second render's time (the first one compiles where the structure is new): the relative cost of the models.
 """
 
@@ -37,9 +38,16 @@ import numpy as np
 import render
 
 MODELS = ("dipole", "pbd", "random_walk")
+LIGHTS = {
+    "directional": {"type": "directional", "direction": [0.5, -0.5, -1.0], "irradiance": 3.0},
+    # from the same side, subtending about 20 degrees: the random walk's paths find it by
+    # themselves (its next-event estimation covers point and directional lights only)
+    "sphere": {"type": "sphere", "center": [3.0, 3.0, 6.0], "radius": 2.5, "radiance": 3.0},
+}
 
 
-def scene_dict(albedo: float, size: float, boundary: str, model: str, res: int, spp: int, sss: int):
+def scene_dict(albedo: float, size: float, boundary: str, model: str, res: int, spp: int, sss: int,
+               light: str = "directional"):
     sigma_t = float(size)  # radius 1: SIZE transport mean free paths to the centre (g = 0)
     medium = {"type": "translucent", "sigma_a": (1 - albedo) * sigma_t, "sigma_s": albedo * sigma_t, "g": 0.0,
               "ior": 1.0 if boundary == "matched" else 1.3, "model": model}
@@ -51,7 +59,7 @@ def scene_dict(albedo: float, size: float, boundary: str, model: str, res: int, 
     return {
         "camera": {"eye": [0, 0, 6.0], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 22, "width": res, "height": res},
         "render": {"spp": spp, "sss_samples": sss, "light_samples": 1, "max_depth": 8},
-        "lights": [{"type": "directional", "direction": [0.5, -0.5, -1.0], "irradiance": 3.0}],
+        "lights": [LIGHTS[light]],
         "materials": materials,
         "shapes": shapes,
     }
@@ -85,6 +93,7 @@ def main(argv=None):
     ap.add_argument("--sss-samples", type=int, default=16)
     ap.add_argument("--walk-spp", type=int, default=64)
     ap.add_argument("--res", type=int, default=12)
+    ap.add_argument("--light", choices=tuple(LIGHTS), default="directional")
     ap.add_argument("--quick", action="store_true", help="a smoke run: 8x8, few samples, two cells")
     args = ap.parse_args(argv)
     albedos = [float(x) for x in args.albedos.split(",")]
@@ -92,7 +101,7 @@ def main(argv=None):
     bounds = args.boundaries.split(",")
     if args.quick:
         albedos, sizes, bounds, args.res, args.spp, args.sss_samples, args.walk_spp = [0.99], [3.0, 30.0], ["air"], 8, 4, 4, 16
-    print(f"{args.res}x{args.res}, BSSRDFs {args.spp} spp x {args.sss_samples} sss samples, random walk {args.walk_spp} spp, "
+    print(f"{args.light} light, {args.res}x{args.res}, BSSRDFs {args.spp} spp x {args.sss_samples} sss samples, random walk {args.walk_spp} spp, "
           f"two keys each; jax {jax.__version__} on {jax.default_backend()}, {os.cpu_count()} cores")
     print("| boundary | reduced albedo | radius (mfp) | dipole error | PBD error | random walk mean (+- s.e.) "
           "| t dipole (s) | t PBD (s) | t walk (s) |")
@@ -100,11 +109,11 @@ def main(argv=None):
     for b in bounds:
         for a in albedos:
             for s in sizes:
-                ref = two_renders(scene_dict(a, s, b, "random_walk", args.res, args.walk_spp, 1))
+                ref = two_renders(scene_dict(a, s, b, "random_walk", args.res, args.walk_spp, 1, args.light))
                 m_ref, v_ref = mean_and_var(ref[0], ref[1])
                 cells, times = [], []
                 for model in ("dipole", "pbd"):
-                    x = two_renders(scene_dict(a, s, b, model, args.res, args.spp, args.sss_samples))
+                    x = two_renders(scene_dict(a, s, b, model, args.res, args.spp, args.sss_samples, args.light))
                     m, v = mean_and_var(x[0], x[1])
                     err = m / m_ref - 1
                     se = (m / m_ref) * math.sqrt(v / m**2 + v_ref / m_ref**2)

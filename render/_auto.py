@@ -58,15 +58,31 @@ ERRORS: dict[str, dict[str, tuple[tuple[float, ...], ...]]] = {
             (20.7, 27.0, 29.7, 31.4, 33.5),
             (16.5, 18.6, 19.1, 21.2, 22.8),
             (17.9, 20.0, 16.9, 17.5, 18.7),
-            (20.3, 25.9, 17.9, 0.0, 0.0),
-            (0.0, 0.0, 0.0, 0.0, 0.0),
+            (20.3, 25.9, 17.9, 15.5, 17.2),
+            (21.2, 29.0, 21.3, 16.8, 16.7),
         ),
         "pbd": (
             (-18.7, -14.4, -9.6, -7.1, -5.1),
             (-8.6, -6.8, -3.8, -1.1, 0.6),
             (2.1, 2.4, 1.9, 3.4, 4.6),
-            (7.4, 10.1, 5.3, 0.0, 0.0),
-            (0.0, 0.0, 0.0, 0.0, 0.0),
+            (7.4, 10.1, 5.3, 4.3, 6.0),
+            (9.0, 13.3, 9.4, 6.5, 6.8),
+        ),
+    },
+    "air": {
+        "dipole": (
+            (-2.2, 32.7, 53.4, 60.3, 63.7),
+            (-15.0, 4.9, 19.9, 26.1, 29.3),
+            (-22.3, -10.0, -0.8, 3.8, 7.5),
+            (-23.1, -11.0, -5.6, -3.2, 0.5),
+            (-22.7, -8.9, -2.9, -2.7, -0.6),
+        ),
+        "pbd": (
+            (-41.4, -20.2, -4.8, 0.4, 3.0),
+            (-40.0, -22.8, -8.0, -2.3, 0.6),
+            (-37.2, -22.0, -8.6, -3.1, 0.5),
+            (-34.7, -16.9, -6.9, -3.1, 0.5),
+            (-33.2, -13.7, -2.9, -1.4, 1.0),
         ),
     },
 }
@@ -103,7 +119,7 @@ class ModelChoice:
         if self.model == "random_walk":
             shown = ", ".join(f"{m} {'unmeasured' if e is None else f'{e:.1f} %'}"
                               for m, e in self.expected if m != "random_walk")
-            why = f"{shown} > {self.tolerance:g} %" if shown else "exact"
+            why = f"expected error {shown}: none within {self.tolerance:g} %" if shown else "exact"
         elif err is not None and err <= self.tolerance:
             why = f"expected error {err:.1f} % <= {self.tolerance:g} %"
         else:  # the best a BSSRDF can do where the random walk is not available
@@ -139,7 +155,9 @@ def expected_error(model: str, boundary: str, albedo, size) -> float | None:
     the random walk, None where the table has no measurement."""
     if model == "random_walk":
         return 0.0
-    table = ERRORS[boundary][model]
+    table = ERRORS.get(boundary, {}).get(model)
+    if table is None:
+        return None
     worst = 0.0
     for a, s in zip(np.atleast_1d(np.asarray(albedo, float)), np.atleast_1d(np.asarray(size, float))):
         e = _interp(table, float(a), float(s))
