@@ -6,6 +6,8 @@ glass shell, printed as a table.
     python benchmarks/auto_rules.py [--albedos 0.5,0.8,0.95,0.99,0.999] [--sizes 1,3,10,30,100]
                                     [--boundaries matched,air,nested] [--spp 16] [--sss-samples 16]
                                     [--walk-spp 64] [--res 12] [--light directional|sphere] [--quick]
+    python benchmarks/auto_rules.py --shell          # the random walk's estimate inside glass
+    python benchmarks/auto_rules.py --default-cost   # the examples: their models against auto
 
 The scene: a sphere of radius 1 (mm_per_unit 1), sigma_t' = SIZE (so SIZE is its radius
 in transport mean free paths), reduced albedo ALBEDO, g = 0, the same in R, G and B, lit by
@@ -84,6 +86,52 @@ def mean_and_var(a, b):
     return float(np.mean(0.5 * (a + b))), float(np.mean((a - b) ** 2) / (4 * n))
 
 
+def shell_ratios(res: int, walk_spp: int, spp: int, sss: int):
+    """The image of a sphere (albedo 0.5, 100 mfp) inside a thin glass shell of a few
+    indices, relative to the same sphere in air, for the random walk and the dipole
+    (directional light, one key)."""
+    print("| shell ior | random walk / in air | dipole / in air | random walk / dipole ratio | n^2 |")
+    print("|---|---|---|---|---|")
+    ratios = {}
+    for model, n in (("random_walk", walk_spp), ("dipole", spp)):
+        base = None
+        for ior in (None, 1.0, 1.2, 1.5):
+            d = scene_dict(0.5, 100, "air" if ior is None else "nested", model, res, n, sss)
+            if ior is not None:
+                d["materials"]["glass"]["ior"] = ior
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                scene = render.scene_from_dict(d, dtype=jnp.float32)
+            m = float(np.mean(np.asarray(render.render(scene, jax.random.key(1)), np.float64)))
+            base = base or m
+            ratios[model, ior] = m / base
+    for ior in (1.0, 1.2, 1.5):
+        rw, dp = ratios["random_walk", ior], ratios["dipole", ior]
+        print(f"| {ior} | {rw:.3f} | {dp:.3f} | {rw / dp:.2f} | {ior * ior:.2f} |", flush=True)
+
+
+def default_cost(spp: int, sss: int):
+    """Render time of the translucent examples at 1/8 resolution: the files' models
+    (dipole) against model = "auto" at the default tolerance (one key after compiling)."""
+    print("| scene | auto picks | dipole (s) | auto (s) | auto / dipole |")
+    print("|---|---|---|---|---|")
+    root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "examples", "scenes")
+    for name in ("milk_sphere", "marble_scales", "skim_vs_whole", "milk_in_glass_sphere"):
+        times = []
+        for model in (None, "auto"):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                scene = render.load_scene(os.path.join(root, name + ".toml"), spp=spp, sss_samples=sss,
+                                          dtype=jnp.float32, sss_model=model)
+            scene = scene.with_camera(width=scene.camera.width // 8, height=scene.camera.height // 8)
+            jax.block_until_ready(render.render(scene, jax.random.key(0)))
+            t0 = time.perf_counter()
+            jax.block_until_ready(render.render(scene, jax.random.key(1)))
+            times.append(time.perf_counter() - t0)
+        picks = ", ".join(f"{k}={c.model}" for k, c in scene.structure.model_choices().items())
+        print(f"| {name} | {picks} | {times[0]:.2f} | {times[1]:.2f} | {times[1] / times[0]:.1f}x |", flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--albedos", default="0.5,0.8,0.95,0.99,0.999")
@@ -95,7 +143,15 @@ def main(argv=None):
     ap.add_argument("--res", type=int, default=12)
     ap.add_argument("--light", choices=tuple(LIGHTS), default="directional")
     ap.add_argument("--quick", action="store_true", help="a smoke run: 8x8, few samples, two cells")
+    ap.add_argument("--shell", action="store_true",
+                    help="instead: a sphere in a thin glass shell of ior 1.0, 1.2, 1.5 against the sphere in air")
+    ap.add_argument("--default-cost", action="store_true",
+                    help="instead: the translucent examples' render time, their files' models against auto")
     args = ap.parse_args(argv)
+    if args.shell:
+        return shell_ratios(args.res, args.walk_spp, args.spp, args.sss_samples)
+    if args.default_cost:
+        return default_cost(args.spp, args.sss_samples)
     albedos = [float(x) for x in args.albedos.split(",")]
     sizes = [float(x) for x in args.sizes.split(",")]
     bounds = args.boundaries.split(",")

@@ -50,8 +50,12 @@ SIZES = (1.0, 3.0, 10.0, 30.0, 100.0)
 
 # ERRORS[boundary][model][row][column]: the mean error in percent of the model's image
 # against the random walk's, rows over ALBEDOS, columns over SIZES, as measured by
-# `python benchmarks/auto_rules.py` (12x12, BSSRDFs 16 spp x 16 sss samples, random walk
-# 64 spp, two keys each; standard errors 0.4-1.0 %; the table in docs/benchmarks.md)
+# `python benchmarks/auto_rules.py --boundaries matched,air` (directional light; standard
+# errors 0.5-1.1 %) and `... --boundaries nested --light sphere` (a sphere light, which
+# the random walk finds by its paths: its next-event estimation through a surrounding
+# glass is not trusted here; standard errors 3-10 %); 12x12, BSSRDFs 16 spp x 16 sss
+# samples, random walk 64 spp, two keys each; the table in docs/benchmarks.md. The nested
+# rows were measured in a thin glass shell (radius 1.1 x the medium's).
 ERRORS: dict[str, dict[str, tuple[tuple[float, ...], ...]]] = {
     "matched": {
         "dipole": (
@@ -83,6 +87,22 @@ ERRORS: dict[str, dict[str, tuple[tuple[float, ...], ...]]] = {
             (-37.2, -22.0, -8.6, -3.1, 0.5),
             (-34.7, -16.9, -6.9, -3.1, 0.5),
             (-33.2, -13.7, -2.9, -1.4, 1.0),
+        ),
+    },
+    "nested": {
+        "dipole": (
+            (-4.0, 36.3, 42.4, 45.2, 46.6),
+            (-4.8, 21.8, 36.6, 45.6, 42.2),
+            (-4.1, 21.7, 27.3, 31.2, 32.7),
+            (-4.1, 23.1, 20.0, 24.0, 23.7),
+            (-3.2, 26.5, 22.8, 20.6, 19.4),
+        ),
+        "pbd": (
+            (6.6, 44.5, 53.3, 57.7, 59.9),
+            (9.2, 30.3, 47.0, 57.8, 54.7),
+            (13.4, 34.4, 44.8, 50.1, 52.5),
+            (16.5, 41.4, 45.9, 53.7, 54.3),
+            (17.6, 48.2, 55.7, 58.7, 59.2),
         ),
     },
 }
