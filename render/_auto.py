@@ -127,6 +127,21 @@ class ModelChoice:
     boundary: str
     expected: tuple[tuple[str, float | None], ...]
     note: str = ""
+    # what the rule was given besides the coefficients, so that `rechoose` can apply it
+    # to other coefficients (a fit's): the smallest extent of the material's solids
+    # (scene units), its mm per unit and ior, why the random walk was not available
+    extent: float = math.inf
+    mm_per_unit: float = 1.0
+    ior: float = 1.0
+    unavailable: str = ""
+    single_scattering: bool = True
+
+    def rechoose(self, sigma_a, sigma_s, g=0.0, tolerance: float | None = None) -> "ModelChoice":
+        """The choice the same rule makes for other coefficients of this material (1/mm
+        per RGB), on the same solids and boundary, at this tolerance or another one."""
+        return choose(self.material, sigma_a, sigma_s, g, self.ior, self.mm_per_unit, [self.extent],
+                      self.boundary == "nested", self.tolerance if tolerance is None else tolerance,
+                      random_walk=self.unavailable, single_scattering=self.single_scattering)
 
     def error(self, model: str) -> float | None:
         return dict(self.expected).get(model)
@@ -232,4 +247,5 @@ def choose(material: str, sigma_a, sigma_s, g, ior: float, mm_per_unit: float, e
         measured = [m for m in candidates if errors[m] is not None]
         chosen = min(measured, key=lambda m: errors[m]) if measured else candidates[0] if candidates else "dipole"
     return ModelChoice(material, chosen, float(tolerance), float(np.min(albedo)), float(np.min(size)), boundary,
-                       tuple(expected), "; ".join(notes))
+                       tuple(expected), "; ".join(notes), smallest, float(mm_per_unit), float(ior), random_walk,
+                       bool(single_scattering))

@@ -183,6 +183,19 @@ def test_choice_is_static_exposed_and_the_override_works():
     assert explicit.structure == scene.structure and hash(explicit.structure) == hash(scene.structure)
 
 
+def test_rechoose_applies_the_same_rule_to_other_coefficients():
+    """What a fitter needs: the rule again at fitted coefficients, on the same solids."""
+    c = choice(sphere_scene({"preset": "wholemilk"}, radius=10.0))
+    p = dipole.preset_table()["wholemilk"]
+    same = c.rechoose(p.sigma_a, p.sigma_s, p.g)
+    assert same == c
+    k = dipole.preset_table()["ketchup"]
+    assert c.rechoose(k.sigma_a, k.sigma_s, k.g).model == "random_walk"
+    assert c.rechoose(p.sigma_a, p.sigma_s, p.g, tolerance=0.01).model == "random_walk"
+    glass = choice(sphere_scene({"preset": "wholemilk"}, radius=10.0, glass=True))
+    assert glass.rechoose(p.sigma_a, p.sigma_s, p.g).boundary == "nested"
+
+
 def test_load_scene_takes_the_tolerance(tmp_path):
     path = os.path.join(ROOT, "examples", "scenes", "milk_sphere.toml")
     loose = render.check_scene(path, sss_model="auto", sss_tolerance=50)
