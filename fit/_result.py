@@ -27,6 +27,7 @@ class MaterialFit:
     mm_per_unit: float
     single_scattering: bool
     dtype: str = "float64"  # of the scene: numbers are written with the digits that round-trip in it
+    model: str = "dipole"  # the model the material was rendered with in the fit
 
     @property
     def sigma_s_prime(self) -> np.ndarray:
@@ -61,6 +62,7 @@ class StageInfo:
     time_s: float
     round: int = 0  # 0: the stage's first solve; k: its k-th re-solve with sampling re-frozen
     stop: str = ""  # why the solve stopped, in words
+    model: str = ""  # the model(s) of the fitted materials in this solve ("dipole", "random_walk", ...)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,6 +115,9 @@ class FitResult:
     budget: Any = None  # fit._uncertainty.ErrorBudget of the standard errors (None: not computed)
     steps: tuple = ()  # fit.StepInfo of every least-squares step, all solves in order
     undetermined: float = 0.3  # threshold of `undetermined_directions` (relative standard error)
+    params: Any = dataclasses.field(repr=False, default=None)  # the solution as the solver's pytree
+    model: str = ""  # the model(s) of the fitted materials in the (last) fit
+    ladder: tuple = ()  # a model ladder's result of every rung (`FitResult`s, first model first)
 
     def undetermined_directions(self) -> list[tuple[float, str]]:
         """(relative standard error, description) of every eigen-direction of the
@@ -161,14 +166,54 @@ class FitResult:
         if self.stages and self.stages[-1].stop:
             lines.append(f"stopped: {self.stages[-1].stop}")
         lines.append(f"time {self.time_s:.1f} s (compilation included), {self.step_time_s:.3f} s per step")
+        if len(self.stages) > 1 or self.ladder:
+            lines += self.stage_lines()
+        if len(self.ladder) > 1:
+            lines += self.ladder_lines()
         if self.budget is not None:
             lines += self.budget.lines()
         lines.append(self.determination())
         return "\n".join(lines)
 
+    def stage_lines(self) -> list[str]:
+        """One line per solve: model, resolution, samples, steps, loss, time, why it stopped."""
+        lines = ["solves:"]
+        for i, st in enumerate(self.stages):
+            rnd = f", re-frozen round {st.round}" if st.round else ""
+            lines.append(f"  {i}: {st.model or '?'} {st.width}x{st.height} {st.spp} spp x {st.sss_samples} sss{rnd}: "
+                         f"{st.num_steps} steps, loss {st.loss:.5g}, {st.time_s:.1f} s; {st.stop or st.result}")
+        return lines
+
+    def ladder_lines(self) -> list[str]:
+        """Per rung of a model ladder: its coefficients with standard errors, loss, steps and time."""
+        lines = ["model ladder (each rung from the solution of the one before; the coefficients above are the last's):"]
+        for k, r in enumerate(self.ladder):
+            verdict = "converged" if r.success else "NOT converged"
+            lines.append(f"  rung {k}: {r.model}: {verdict}, {r.num_steps} steps in {len(r.stages)} solves, "
+                         f"loss {r.loss_history[0]:.5g} -> {r.loss_history[-1]:.5g}, relative RMSE "
+                         f"{', '.join(f'{x:.4f}' for x in r.rel_rmse)}, {r.time_s:.1f} s")
+            for m in r.materials.values():
+                for key in ("sigma_a", "sigma_s_prime"):
+                    val, err = getattr(m, key), getattr(m, key + "_err")
+                    cells = "  ".join(f"{v:.5g} +- {e:.2g}" for v, e in zip(val, err))
+                    lines.append(f"    {m.name} {key:<13} R G B: {cells}")
+        return lines
+
+    def rung_dict(self) -> dict[str, Any]:
+        """The numbers of one rung of a ladder (no history)."""
+        return {"model": self.model, "materials": {k: m.as_dict() for k, m in self.materials.items()},
+                "success": self.success, "result": self.result, "num_steps": self.num_steps,
+                "loss_start": float(self.loss_history[0]), "loss": float(self.loss_history[-1]),
+                "rel_rmse": self.rel_rmse.tolist(), "time_s": self.time_s, "step_time_s": self.step_time_s,
+                "stages": [dataclasses.asdict(s) for s in self.stages],
+                "exposure": None if self.exposure is None else self.exposure.tolist(),
+                "exposure_err": None if self.exposure_err is None else self.exposure_err.tolist()}
+
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready numbers (no images)."""
         return {
+            "model": self.model,
+            "ladder": [r.rung_dict() for r in self.ladder],
             "materials": {k: m.as_dict() for k, m in self.materials.items()},
             "exposure": None if self.exposure is None else self.exposure.tolist(),
             "exposure_err": None if self.exposure_err is None else self.exposure_err.tolist(),

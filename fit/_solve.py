@@ -41,6 +41,7 @@ from ._lm import StepInfo, residuals_and_jacobian, solve as lm_solve
 from ._residuals import LOSSES, FitArgs, model_images, scalar_loss
 from ._uncertainty import estimate as estimate_uncertainty
 from ._determination import UNDETERMINED
+from ._ladder import check_solver, parse_models, scene_models, with_model
 from ._result import FitResult, MaterialFit, StageInfo
 from ._targets import check_mask, check_target, read_mask, read_target
 
@@ -252,6 +253,8 @@ def fit_materials(
     jacobian_keys: int = 4,
     target_noise: float | None = None,
     undetermined: float = UNDETERMINED,
+    models=None,
+    _start: dict | None = None,
 ) -> FitResult:
     """Fit sigma_a and sigma_s (RGB, 1/mm) of translucent `materials` so that renders of
     `scene` match `targets`.
@@ -303,6 +306,13 @@ def fit_materials(
     - `undetermined`: a direction of the log-parameters whose standard error exceeds
       this (0.3 = 30%) is reported as undetermined, and the fit is not called
       converged without saying so (`FitResult.determination`).
+    - `models`: None (render with the scene's models), a model name (``"dipole"``,
+      ``"pbd"``, ``"random_walk"``: every translucent material of every scene), or a
+      ladder ``("dipole", "random_walk")``: fit with each model in turn, each from the
+      solution of the one before; an entry ``"MODEL:SPP"`` also sets that rung's camera
+      samples per pixel (`fit._ladder`). `FitResult.ladder` holds every rung's result.
+      The random walk has forward-mode derivatives only: it needs ``solver="lm"`` or
+      ``"gn"``.
 
     **Returns:** a `FitResult`. Standard errors (log-parameters, propagated to 1/mm by
     the delta method: err(sigma) = sigma err(log sigma)) are those of the last stage;
@@ -311,6 +321,12 @@ def fit_materials(
     **Raises:** `FitError` (a ValueError) for bad targets, masks, materials or options;
     `render.ImageError` for unreadable image files.
     """
+    kwargs = {k: v for k, v in locals().items() if k not in ("scene", "targets", "materials", "models", "_start")}
+    rungs = parse_models(models)
+    if rungs is not None and len(rungs) > 1:
+        from ._ladder import run_ladder
+
+        return run_ladder(fit_materials, scene, targets, materials, rungs, kwargs)
     t_start = time.perf_counter()
     if solver not in SOLVERS:
         raise FitError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}")
@@ -333,6 +349,16 @@ def fit_materials(
     for s in scenes:
         if not isinstance(s, Scene):
             raise FitError(f"expected a render.Scene, got {type(s).__name__}")
+    if rungs is not None:
+        converted: dict[int, Scene] = {}  # the same scene for several targets stays one object
+        for i, s in enumerate(scenes):
+            if id(s) not in converted:
+                c = with_model(s, rungs[0].model)
+                if rungs[0].spp is not None:
+                    c = c.with_settings(spp=rungs[0].spp)
+                converted[id(s)] = c
+            scenes[i] = converted[id(s)]
+    check_solver(solver, scenes, materials if not isinstance(materials, str) else (materials,))
     if not (isinstance(jacobian_keys, int) and jacobian_keys >= 0):
         raise FitError(f"jacobian_keys must be a non-negative integer, got {jacobian_keys!r}")
     if target_noise is not None and not (isinstance(target_noise, (int, float)) and target_noise > 0):
@@ -357,7 +383,7 @@ def fit_materials(
     if not stages:
         raise FitError("schedule: give at least one stage")
 
-    y = initial_params(scenes[0], names, len(tgts), fit_exposure, init)
+    y = initial_params(scenes[0], names, len(tgts), fit_exposure, init) if _start is None else _start
     sol_obj = make_solver(solver, rtol, atol)
     losses, stage_of, trials, infos = [], [], [], []
     all_steps: list[StepInfo] = []
@@ -433,7 +459,8 @@ def fit_materials(
         step_time = float(np.median(times)) if len(times) else float("nan")
         sc0 = s_scenes[0]
         infos.append(StageInfo(stage.downsample, sc0.camera.width, sc0.camera.height, sc0.settings.spp,
-                               sc0.settings.sss_samples, int(nsteps), msg, ok, final_loss, elapsed, rnd, stop))
+                               sc0.settings.sss_samples, int(nsteps), msg, ok, final_loss, elapsed, rnd, stop,
+                               "+".join(scene_models(sc0, names))))
         last = (args, res, np.asarray(jac, np.float64), imgs, s_tgts, s_masks, step_time, ok, msg)
         # the last stage again, with the sampling frozen at the new solution, until the
         # solution stops moving (`resample_tol`, in log units) or `resample` rounds are spent
@@ -465,7 +492,7 @@ def fit_materials(
         ss_e = ss * np.array([se[idx[f"log_sigma_s[{name}][{c}]"]] for c in "RGB"])
         mats[name] = MaterialFit(name, sa, ss, sa_e, ss_e, np.asarray(p["g"], np.float64), float(p["ior"]),
                                  float(p["mm_per_unit"]), bool(info.single_scattering),
-                                 str(np.dtype(scenes[0].dtype)))
+                                 str(np.dtype(scenes[0].dtype)), info.model)
     exposure = exposure_err = None
     if fit_exposure:
         exposure = np.exp(np.asarray(y["log_exposure"], np.float64))
@@ -480,5 +507,5 @@ def fit_materials(
         covariance=cov, param_names=tuple(pnames), images=images, targets=tuple(np.asarray(t, np.float32) for t in s_tgts),
         masks=tuple(s_masks), rel_rmse=rel, time_s=time.perf_counter() - t_start, step_time_s=step_time,
         solver=solver, loss=loss, scene=fitted_scene, budget=budget, steps=tuple(all_steps),
-        undetermined=float(undetermined),
+        undetermined=float(undetermined), params=y, model="+".join(scene_models(scenes[0], names)),
     )

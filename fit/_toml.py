@@ -29,7 +29,8 @@ def _rgb(v, dtype) -> str:
 
 def material_table(m: MaterialFit) -> str:
     """``[materials.NAME]`` with type, sigma_a, sigma_s (RGB, 1/mm, unreduced), g, ior,
-    and mm_per_unit / single_scattering where they differ from the scene defaults (1.0,
+    the model the coefficients were fitted with (coefficients are the model's: a dipole
+    fit is not a measurement of the medium), and mm_per_unit / single_scattering where they differ from the scene defaults (1.0,
     true). The standard errors go in a comment above the table."""
     lines = [
         f"# {m.name}: standard errors sigma_a +- [{', '.join(f'{e:.3g}' for e in m.sigma_a_err)}], "
@@ -41,6 +42,7 @@ def material_table(m: MaterialFit) -> str:
         f"sigma_s = [{', '.join(_num(x, m.dtype) for x in m.sigma_s)}]",
         f"g = {_rgb(m.g, m.dtype)}",
         f"ior = {_num(m.ior, m.dtype)}",
+        f'model = "{m.model}"',
     ]
     if m.mm_per_unit != 1.0:
         lines.append(f"mm_per_unit = {_num(m.mm_per_unit, m.dtype)}")
@@ -60,6 +62,16 @@ def fitted_toml(result: FitResult, *, source: str | None = None) -> str:
     ]
     if source:
         head.append(f"# scene: {source}")
+    if result.stages:
+        head.append("# solves (model, resolution, samples, steps, loss, time): " + "; ".join(
+            f"{st.model or '?'} {st.width}x{st.height} {st.spp}x{st.sss_samples} {st.num_steps} steps "
+            f"{st.loss:.5g} {st.time_s:.1f} s" for st in result.stages))
+    for k, r in enumerate(result.ladder if len(result.ladder) > 1 else ()):
+        for m in r.materials.values():
+            head.append(f"# rung {k} ({r.model}): {m.name} sigma_a = [{', '.join(f'{x:.6g}' for x in m.sigma_a)}] "
+                        f"+- [{', '.join(f'{x:.3g}' for x in m.sigma_a_err)}], sigma_s = "
+                        f"[{', '.join(f'{x:.6g}' for x in m.sigma_s)}] +- [{', '.join(f'{x:.3g}' for x in m.sigma_s_err)}]"
+                        f", loss {r.loss_history[-1]:.5g}, {r.num_steps} steps, {r.time_s:.1f} s")
     if result.exposure is not None:
         head.append(f"# fitted exposure per target: [{', '.join(f'{e:.6g}' for e in result.exposure)}]")
     return "\n".join(head) + "\n\n" + "\n".join(material_table(m) for m in result.materials.values())

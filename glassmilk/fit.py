@@ -40,6 +40,24 @@ def register(sub) -> None:
                         "(default 2; 0: sampling stays frozen at the start)")
     p.add_argument("--rtol", type=float, default=1e-5, help="relative tolerance (default 1e-5)")
     p.add_argument("--atol", type=float, default=1e-6, help="absolute tolerance (default 1e-6)")
+    g = p.add_argument_group("models, stopping and standard errors")
+    g.add_argument("--models", metavar="MODEL[:SPP],...",
+                   help="model ladder: fit with the first model, then polish with each next one from the solution "
+                        "before (e.g. dipole,random_walk:256; :SPP sets that rung's camera samples per pixel); "
+                        f"models: {', '.join(common.SSS_MODELS)}. Default: the scene's model (or --sss-model). "
+                        "The random walk has forward-mode derivatives only (needs --solver lm or gn)")
+    g.add_argument("--noise-tol", metavar="X",
+                   help="stop once a step changes the loss by less than X times the residual variance, i.e. moves "
+                        "the solution by less than sqrt(2X) standard errors (default 0.02: 0.2 standard errors)")
+    g.add_argument("--target-noise", metavar="X",
+                   help="the target's per-pixel noise (standard deviation) as a fraction of its mean over the mask, "
+                        "> 0 (default: estimated from the residual)")
+    g.add_argument("--jacobian-keys", metavar="N",
+                   help="other keys at which the residuals and Jacobian are evaluated at the solution, so that the "
+                        "standard errors include the fit's own render noise (default 4; 0: the fixed-key formula)")
+    g.add_argument("--undetermined", metavar="X",
+                   help="relative standard error above which a direction of the log-parameters is reported "
+                        "undetermined (default 0.3 = 30%%)")
     p.add_argument("-o", "--output", required=True, help="fitted materials as TOML ([materials.NAME] tables)")
     p.add_argument("--report", metavar="DIR", help="write side_by_side.png, loss.png, summary.json/.txt, fit_T.exr here")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-step progress")
@@ -65,6 +83,7 @@ def cmd_fit(args) -> int:
     loss = args.loss or "l2"
     if loss != "l2" and args.solver != "bfgs":
         raise UsageError(f"--loss {loss} needs --solver bfgs")
+    keywords = fitter_keywords(args)
     common.check_scene(args)
     plots = bool(args.report) and common.have_matplotlib()
     common.setup_jax(args)
@@ -88,7 +107,7 @@ def cmd_fit(args) -> int:
     res = fit_materials(scene, args.target, args.material, mask=args.mask, fit_exposure=args.exposure,
                         solver=args.solver, loss=loss, loss_scale=args.loss_scale, init=args.init,
                         schedule=schedule, max_steps=args.max_steps, rtol=args.rtol, atol=args.atol,
-                        on_step=on_step, progress=progress, resample=args.resample)
+                        on_step=on_step, progress=progress, resample=args.resample, **keywords)
     elapsed = time.perf_counter() - t0
     print(res.summary())
     write_fitted_toml(args.output, res, source=args.scene)
@@ -96,7 +115,7 @@ def cmd_fit(args) -> int:
     if args.report:
         inputs = dict(scene=args.scene, targets=args.target, materials=args.material, mask=args.mask,
                       solver=args.solver, loss=loss, exposure=args.exposure, init=args.init, schedule=args.schedule,
-                      resample=args.resample,
+                      resample=args.resample, **{k: v for k, v in keywords.items()},
                       spp=scene.settings.spp, sss_samples=scene.settings.sss_samples, seed=scene.settings.seed)
         for p in write_report(args.report, res, inputs=inputs, plots=plots):
             print(f"wrote {p}")
@@ -107,3 +126,57 @@ def cmd_fit(args) -> int:
         raise UsageError(f"--report {args.report}: the plots (side_by_side.png, loss.png) need matplotlib, which "
                          f"is not installed (pip install matplotlib); the fit and the text report were written")
     return 0
+
+
+def _number(flag: str, text: str | None, *, integer: bool = False, positive: bool = False):
+    """The value of a numeric flag, or UsageError naming the flag (plain Python)."""
+    if text is None:
+        return None
+    what = "an integer" if integer else "a number"
+    try:
+        value = int(text) if integer else float(text)
+    except ValueError:
+        raise UsageError(f"{flag} must be {what}, got {text!r}") from None
+    if not integer and not (value == value and abs(value) != float("inf")):
+        raise UsageError(f"{flag} must be a finite number, got {text!r}")
+    if positive and not value > 0:
+        raise UsageError(f"{flag} must be > 0, got {text}")
+    if not positive and value < 0:
+        raise UsageError(f"{flag} must be >= 0, got {text}")
+    return value
+
+
+def parse_models(text: str) -> list[str]:
+    """``--models dipole,random_walk:256`` as the list `fit.fit_materials(models=...)` takes,
+    checked in plain Python (the names are `common.SSS_MODELS`)."""
+    items = [t.strip() for t in text.split(",")]
+    for item in items:
+        name, sep, spp = item.partition(":")
+        if name not in common.SSS_MODELS:
+            raise UsageError(f"--models {text}: unknown model {name!r}; expected MODEL[:SPP],... with MODEL one of "
+                             f"{', '.join(common.SSS_MODELS)}")
+        if sep and not (spp.isdigit() and int(spp) >= 1):
+            raise UsageError(f"--models {text}: {item!r}: the samples per pixel after ':' must be an integer >= 1")
+    return items
+
+
+def fitter_keywords(args) -> dict:
+    """The keywords of `fit.fit_materials` given by --models, --noise-tol, --target-noise,
+    --jacobian-keys and --undetermined (only those given), checked before JAX starts."""
+    out = {}
+    if args.models is not None:
+        if args.sss_model is not None:
+            raise UsageError("give --models or --sss-model, not both (--models MODEL fits with that one model)")
+        out["models"] = parse_models(args.models)
+    models = out.get("models", [args.sss_model] if args.sss_model else [])
+    if args.solver == "bfgs" and any(m.partition(":")[0] == "random_walk" for m in models):
+        raise UsageError("--solver bfgs needs reverse-mode gradients, which the random walk (a while_loop) does not "
+                         "have: use --solver lm or gn")
+    for flag, key, integer, positive in (("--noise-tol", "noise_tol", False, False),
+                                         ("--target-noise", "target_noise", False, True),
+                                         ("--jacobian-keys", "jacobian_keys", True, False),
+                                         ("--undetermined", "undetermined", False, True)):
+        value = _number(flag, getattr(args, key), integer=integer, positive=positive)
+        if value is not None:
+            out[key] = value
+    return out
