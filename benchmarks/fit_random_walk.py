@@ -1,7 +1,7 @@
 """Fits against Mitsuba 3's volumetric references: the dipole and the random walk.
 
     python benchmarks/fit_random_walk.py [--scenes milk,marble] [--pool 4] [--spp 256]
-                                         [--dipole-spp 16 --sss-samples 32] [--max-steps 20]
+                                         [--dipole-spp 16*pool^2 --sss-samples 32] [--max-steps 20]
                                          [--resample 1] [--jacobian-keys 2] [--direct] [--quick]
 
 Targets: `tests/data/milk_sphere_volpath_x8.exr` (whole milk) and
@@ -110,7 +110,8 @@ def print_case(c):
             cells = []
             for _, m, _ in c["rows"]:
                 v, e = getattr(m, key)[ch], getattr(m, key + "_err")[ch]
-                cells.append(f"{v:.4g} +- {e:.2g} (x{v / true[ch]:.2f}, z {(v - true[ch]) / e:+.1f})")
+                z = f"z {(v - true[ch]) / e:+.1f}" if np.isfinite(e) and e > 0 else "undetermined"
+                cells.append(f"{v:.4g} +- {e:.2g} (x{v / true[ch]:.2f}, {z})")
             name = "sigma_s'" if key == "sigma_s_prime" else key
             print(f"| {name} {label} | {true[ch]:.4g} | " + " | ".join(cells) + " |")
     cells = [f"loss {r.loss_history[0]:.4g} -> {r.loss_history[-1]:.4g}, RMSE {r.rel_rmse[0]:.4f}, "
@@ -127,7 +128,9 @@ def main():
     p.add_argument("--scenes", default="milk,marble")
     p.add_argument("--pool", type=int, default=4, help="further KxK pooling of the 8x8-block references (default 4)")
     p.add_argument("--spp", type=int, default=256, help="random-walk camera samples per pixel (default 256)")
-    p.add_argument("--dipole-spp", type=int, default=16)
+    p.add_argument("--dipole-spp", type=int, default=None,
+                   help="dipole camera samples per pixel (default 16 x pool^2: the samples per area of the "
+                        "tests' 24x24 dipole fit)")
     p.add_argument("--sss-samples", type=int, default=32)
     p.add_argument("--chunk-size", type=int, default=None)
     p.add_argument("--max-steps", type=int, default=20)
@@ -138,6 +141,8 @@ def main():
     args = p.parse_args()
     if args.quick:
         args.pool, args.spp, args.max_steps, args.resample, args.jacobian_keys = 8, 16, 3, 0, 1
+    if args.dipole_spp is None:
+        args.dipole_spp = 16 * args.pool ** 2
     print(machine_line())
     print(f"pool {args.pool}, random walk {args.spp} spp, dipole {args.dipole_spp} spp x {args.sss_samples} sss, "
           f"max {args.max_steps} steps, {args.resample} re-freezing rounds, {args.jacobian_keys} Jacobian keys, "
