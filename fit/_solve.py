@@ -310,7 +310,7 @@ def fit_materials(
       ``"pbd"``, ``"random_walk"``: every translucent material of every scene), or a
       ladder ``("dipole", "random_walk")``: fit with each model in turn, each from the
       solution of the one before; an entry ``"MODEL:SPP"`` also sets that rung's camera
-      samples per pixel (`fit._ladder`). `FitResult.ladder` holds every rung's result.
+      samples per pixel (fit/_ladder.py). `FitResult.ladder` holds every rung's result.
       The random walk has forward-mode derivatives only: it needs ``solver="lm"`` or
       ``"gn"``.
 
