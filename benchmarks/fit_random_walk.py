@@ -140,7 +140,7 @@ def main():
     p.add_argument("-v", "--verbose", action="store_true", help="print every step and the fits' summaries")
     args = p.parse_args()
     if args.quick:
-        args.pool, args.spp, args.max_steps, args.resample, args.jacobian_keys = 8, 16, 3, 0, 1
+        args.pool, args.spp, args.max_steps, args.resample, args.jacobian_keys = 4, 16, 3, 0, 1
     if args.dipole_spp is None:
         args.dipole_spp = 16 * args.pool ** 2
     print(machine_line())
