@@ -12,6 +12,14 @@ walk. `fit_materials(..., models=...)` chooses it in the fit instead:
   standard errors); `FitResult.ladder` keeps the result of every rung, the fit's
   coefficients and errors are the last rung's.
 
+- ``models="auto"``: the cheapest adequate model per material, as ``model = "auto"``
+  chooses it (render._auto: the measured error of each model for that medium and object
+  within ``sss_tolerance``). The scene must carry those choices (loaded with
+  ``sss_model="auto"``, or materials with ``model = "auto"``). The fit runs with them;
+  then the rule is applied again at the fitted coefficients, and where it now demands
+  another model (the fitted medium is thinner or darker than the start, say), the fit is
+  polished with that model from the solution: a ladder of one or two rungs.
+
 A rung may name its own camera samples per pixel, ``"random_walk:256"``: the random
 walk draws one walk per camera sample and has no BSSRDF probe points, so it needs far
 more samples than the dipole for the same noise.
@@ -30,6 +38,9 @@ from render import Scene
 from render._scene import TRANSLUCENT_MODELS
 
 from ._errors import FitError
+
+AUTO = "auto"
+"""The rung that takes each material's model from `render._auto`'s rule (`run_auto`)."""
 
 FORWARD_ONLY_MODELS = ("random_walk",)
 """Models whose render has forward-mode derivatives only (a `lax.while_loop`)."""
@@ -57,12 +68,13 @@ class Rung:
         else:
             raise FitError(f"a model must be a name ({', '.join(TRANSLUCENT_MODELS)}), optionally MODEL:SPP, "
                            f"got {item!r}")
-        if rung.model not in TRANSLUCENT_MODELS:
+        if rung.model not in TRANSLUCENT_MODELS + (AUTO,):
             import difflib
 
-            near = difflib.get_close_matches(rung.model, TRANSLUCENT_MODELS, n=1, cutoff=0.5)
+            near = difflib.get_close_matches(rung.model, TRANSLUCENT_MODELS + (AUTO,), n=1, cutoff=0.5)
             hint = f" (did you mean {near[0]!r}?)" if near else ""
-            raise FitError(f"unknown model {rung.model!r}{hint}; expected one of {', '.join(TRANSLUCENT_MODELS)}")
+            raise FitError(f"unknown model {rung.model!r}{hint}; expected one of {', '.join(TRANSLUCENT_MODELS)} "
+                           f"or {AUTO!r}")
         if rung.spp is not None and rung.spp < 1:
             raise FitError(f"bad model {item!r}: the samples per pixel must be >= 1")
         return rung
@@ -80,7 +92,11 @@ def parse_models(models) -> tuple[Rung, ...] | None:
         raise FitError(f"models must be a model name or a sequence of them, got {models!r}")
     if not items:
         raise FitError("models: give at least one model")
-    return tuple(Rung.parse(m) for m in items)
+    rungs = tuple(Rung.parse(m) for m in items)
+    if len(rungs) > 1 and any(r.model == AUTO for r in rungs):
+        raise FitError("models: 'auto' is a ladder by itself (the chosen models, then the model the rule demands "
+                       "at the fitted coefficients): give it alone")
+    return rungs
 
 
 def scene_models(scene: Scene, materials: Sequence[str] | None = None) -> tuple[str, ...]:
@@ -90,6 +106,24 @@ def scene_models(scene: Scene, materials: Sequence[str] | None = None) -> tuple[
         if m.mtype == "translucent" and (materials is None or m.name in materials) and m.model not in out:
             out.append(m.model)
     return tuple(out)
+
+
+def with_models(scene: Scene, models: dict, choices: dict | None = None) -> Scene:
+    """`scene` with translucent material NAME rendered by ``models[NAME]`` (the others as
+    they are); ``choices`` (name -> render._auto.ModelChoice) replaces the recorded
+    choices of those materials. Checked as `with_model`."""
+    st = scene.structure
+    mats = []
+    for m in st.materials:
+        if m.mtype == "translucent" and m.name in models:
+            m = dataclasses.replace(m, model=models[m.name])
+            if choices and m.name in choices:
+                m = dataclasses.replace(m, choice=choices[m.name])
+        mats.append(m)
+    mats = tuple(mats)
+    if "random_walk" in models.values():
+        _check_random_walk(scene, [m for m in st.materials if m.name in models and models[m.name] == "random_walk"])
+    return dataclasses.replace(scene, structure=dataclasses.replace(st, materials=mats))
 
 
 def with_model(scene: Scene, model: str) -> Scene:
@@ -104,22 +138,25 @@ def with_model(scene: Scene, model: str) -> Scene:
     if mats == st.materials:
         return scene
     if model == "random_walk":
-        import numpy as np
-
-        for m in st.materials:
-            if m.mtype != "translucent":
-                continue
-            p = scene.material_params(m.name)
-            sigma_t = np.asarray(p["sigma_a"]) + np.asarray(p["sigma_s"])
-            if not np.all(sigma_t > 0):
-                raise FitError(f"{scene.source}: material {m.name!r}: a random-walk medium needs sigma_a + sigma_s > 0 "
-                               f"in every channel, got {sigma_t.tolist()}")
-        if scene.settings.branching == "tree":
-            raise FitError(f'{scene.source}: branching = "tree" is not available with the random walk; use "random"')
-        if scene.settings.transport == "path":
-            raise FitError(f'{scene.source}: transport = "path" is not available with the random walk yet; '
-                           f'use "whitted"')
+        _check_random_walk(scene, [m for m in st.materials if m.mtype == "translucent"])
     return dataclasses.replace(scene, structure=dataclasses.replace(st, materials=mats))
+
+
+def _check_random_walk(scene: Scene, materials) -> None:
+    """Refuse, with `FitError`, what the random walk cannot render."""
+    import numpy as np
+
+    for m in materials:
+        p = scene.material_params(m.name)
+        sigma_t = np.asarray(p["sigma_a"]) + np.asarray(p["sigma_s"])
+        if not np.all(sigma_t > 0):
+            raise FitError(f"{scene.source}: material {m.name!r}: a random-walk medium needs sigma_a + sigma_s > 0 "
+                           f"in every channel, got {sigma_t.tolist()}")
+    if scene.settings.branching == "tree":
+        raise FitError(f'{scene.source}: branching = "tree" is not available with the random walk; use "random"')
+    if scene.settings.transport == "path":
+        raise FitError(f'{scene.source}: transport = "path" is not available with the random walk yet; '
+                       f'use "whitted"')
 
 
 def check_solver(solver: str, scenes: Sequence[Scene], materials: Sequence[str]) -> None:
@@ -137,14 +174,53 @@ def run_ladder(fit_fn, scene, targets, materials, rungs: Sequence[Rung], kwargs:
     """Fit with every rung's model in turn (`fit_fn` = `fit_materials` with `kwargs`),
     each from the solution of the one before; the last rung's result with the stages,
     histories, steps and time of all rungs, and `ladder` = every rung's result."""
-    import numpy as np
-
     results = []
     start = None
     for rung in rungs:
         r = fit_fn(scene, targets, materials, models=(rung,), _start=start, **kwargs)
         results.append(r)
         start = r.params
+    return combine(results)
+
+
+def run_auto(fit_fn, scene, targets, materials, rung: Rung, kwargs: dict):
+    """``models="auto"`` (module docstring): fit with the models the scene's rule chose,
+    apply the rule again at the fitted coefficients and, where it now demands another
+    model, polish with it from the solution. Returns the combined result (`combine`):
+    `ladder` holds one or two rungs."""
+    scenes = scene if isinstance(scene, (list, tuple)) else [scene]
+    if any(s is not scenes[0] for s in scenes[1:]):
+        raise FitError("models='auto' takes one scene (for several targets, pass the one scene once)")
+    sc = scenes[0]
+    choices = sc.structure.model_choices()
+    if not choices:
+        raise FitError(f"{sc.source}: models='auto' applies the rule of model = \"auto\", and no material of this "
+                       f"scene was chosen by it: load the scene with sss_model='auto' (glassmilk fit --models auto "
+                       f"does), or set model = \"auto\" in its materials")
+    if rung.spp is not None:
+        sc = sc.with_settings(spp=rung.spp)
+    first = fit_fn(sc, targets, materials, models=None, **kwargs)
+    again = {}
+    for name, choice in choices.items():
+        fitted = first.materials.get(name)
+        if fitted is None:
+            continue
+        new = choice.rechoose(fitted.sigma_a, fitted.sigma_s, fitted.g)
+        if new.model != choice.model:
+            again[name] = new
+    if not again:
+        return combine([first])
+    polished = with_models(sc, {n: c.model for n, c in again.items()}, again)
+    second = fit_fn(polished, targets, materials, models=None, _start=first.params, **kwargs)
+    return combine([first, second])
+
+
+def combine(results):
+    """One result from the rungs' results (first model first): the last rung's
+    coefficients and errors, with the stages, histories, steps and time of all of them,
+    and `ladder` = every rung's result."""
+    import numpy as np
+
     last = results[-1]
     stages, hist, hist_stage, trials, steps = [], [], [], [], []
     for r in results:

@@ -312,7 +312,9 @@ def fit_materials(
       solution of the one before; an entry ``"MODEL:SPP"`` also sets that rung's camera
       samples per pixel (fit/_ladder.py). `FitResult.ladder` holds every rung's result.
       The random walk has forward-mode derivatives only: it needs ``solver="lm"`` or
-      ``"gn"``.
+      ``"gn"``. ``"auto"``: the models `model = "auto"` chose (the scene must carry
+      those choices: load it with ``sss_model="auto"``), then, if the rule demands
+      another model at the fitted coefficients, a polish with it (fit/_ladder.py).
 
     **Returns:** a `FitResult`. Standard errors (log-parameters, propagated to 1/mm by
     the delta method: err(sigma) = sigma err(log sigma)) are those of the last stage;
@@ -323,6 +325,10 @@ def fit_materials(
     """
     kwargs = {k: v for k, v in locals().items() if k not in ("scene", "targets", "materials", "models", "_start")}
     rungs = parse_models(models)
+    if rungs is not None and rungs[0].model == "auto":
+        from ._ladder import run_auto
+
+        return run_auto(fit_materials, scene, targets, materials, rungs[0], kwargs)
     if rungs is not None and len(rungs) > 1:
         from ._ladder import run_ladder
 

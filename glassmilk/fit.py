@@ -44,7 +44,9 @@ def register(sub) -> None:
     g.add_argument("--models", metavar="MODEL[:SPP],...",
                    help="model ladder: fit with the first model, then polish with each next one from the solution "
                         "before (e.g. dipole,random_walk:256; :SPP sets that rung's camera samples per pixel); "
-                        f"models: {', '.join(common.SSS_MODELS)}. Default: the scene's model (or --sss-model). "
+                        f"models: {', '.join(common.SSS_MODELS)}; or 'auto' alone: the cheapest adequate model per "
+                        "material (as --sss-model auto, --sss-tolerance), then the model the rule demands at the "
+                        "fitted coefficients. Default: the scene's model (or --sss-model). "
                         "The random walk has forward-mode derivatives only (needs --solver lm or gn)")
     g.add_argument("--noise-tol", metavar="X",
                    help="stop once a step changes the loss by less than X times the residual variance, i.e. moves "
@@ -152,9 +154,12 @@ def parse_models(text: str) -> list[str]:
     items = [t.strip() for t in text.split(",")]
     for item in items:
         name, sep, spp = item.partition(":")
-        if name not in common.SSS_MODELS:
+        if name not in common.SSS_MODEL_CHOICES:
             raise UsageError(f"--models {text}: unknown model {name!r}; expected MODEL[:SPP],... with MODEL one of "
-                             f"{', '.join(common.SSS_MODELS)}")
+                             f"{', '.join(common.SSS_MODEL_CHOICES)}")
+        if name == "auto" and len(items) > 1:
+            raise UsageError(f"--models {text}: 'auto' is a ladder by itself (the chosen models, then the model the "
+                             f"rule demands at the fitted coefficients): give --models auto alone")
         if sep and not (spp.isdigit() and int(spp) >= 1):
             raise UsageError(f"--models {text}: {item!r}: the samples per pixel after ':' must be an integer >= 1")
     return items
@@ -168,6 +173,8 @@ def fitter_keywords(args) -> dict:
         if args.sss_model is not None:
             raise UsageError("give --models or --sss-model, not both (--models MODEL fits with that one model)")
         out["models"] = parse_models(args.models)
+        if out["models"][0].partition(":")[0] == "auto":
+            args.sss_model = "auto"  # the scene is loaded with the rule's choices (and --sss-tolerance)
     models = out.get("models", [args.sss_model] if args.sss_model else [])
     if args.solver == "bfgs" and any(m.partition(":")[0] == "random_walk" for m in models):
         raise UsageError("--solver bfgs needs reverse-mode gradients, which the random walk (a while_loop) does not "
