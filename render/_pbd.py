@@ -8,8 +8,10 @@ place of J01's single scattering.
 
 Tables depend on the relative index eta = ior / n_outside and on g, both traced. They are
 built once per render, inside the compiled program but before the chunk loop
-(`attach_tables`), for every translucent material and every index the material can sit in
-(air, each dielectric's and each translucent material's ior: a static list); a shading
+(`attach_tables`), for every translucent material and every index a PBD surface can sit
+in (air, and the ior of each medium whose shapes have a lower priority than the highest
+PBD shape: a static list, `_outside_rows`), one table per channel only where g differs
+between the channels; a shading
 point picks the table of the index nearest to the medium actually around it. Two sets are
 built: the profile's, from the current (differentiable) coefficients, and the sampling
 one, from the frozen coefficients where sampling is frozen (`Scene.with_frozen_sampling`),
@@ -43,17 +45,56 @@ def pbd_flags(scene: Scene) -> jnp.ndarray:
     return jnp.asarray([m.model == "pbd" for m in scene.structure.materials if m.mtype == "translucent"])
 
 
+def _outside_rows(structure) -> tuple[tuple[str, int], ...]:
+    """(material type, row) of every medium that can lie around the surface of a PBD
+    shape, from the priorities alone (static): a surface inside a solid of higher
+    priority is no interface, and overlapping solids have different priorities, so the
+    medium around a PBD surface is a solid of lower priority than its shape, or air."""
+    models = {m.name: m.model for m in structure.materials if m.mtype == "translucent"}
+    top = max(s.priority for s in structure.shapes if s.mtype == "translucent" and models[s.material] == "pbd")
+    rows = []
+    for s in structure.shapes:
+        if s.mtype in ("dielectric", "translucent") and s.priority < top and (s.mtype, s.mindex) not in rows:
+            rows.append((s.mtype, s.mindex))
+    return tuple(rows)
+
+
 def _candidates(scene: Scene):
+    """Outside indices a PBD surface can meet: air, and the media of lower priority."""
+    ior = {"dielectric": scene.dielectric.ior, "translucent": scene.translucent.ior}
     ns = [jnp.ones((1,), scene.dtype)]
-    if scene.dielectric.ior.shape[0]:
-        ns.append(scene.dielectric.ior)
-    ns.append(scene.translucent.ior)
+    ns += [ior[t][i][None] for t, i in _outside_rows(scene.structure)]
     return jnp.concatenate(ns)
 
 
 def _build(ior, g, n_out):
-    per = jax.vmap(lambda n, gm, i: dipole.pbd_tables(i / n, gm), in_axes=(0, None, None))  # over K
-    return jax.vmap(lambda gm, i: per(n_out, gm, i))(g, ior)  # over materials
+    """Tables (n_translucent, K, 3, ...) of eta = ior / n_out for every material and
+    candidate index. Where every material's g is the same in its three channels (the
+    presets), one table per (material, index) is built and shared by the channels: the
+    same numbers as three, a third of the work (`lax.cond` runs one branch).
+
+    Every (material, index[, channel]) combination is one element of a single flat `vmap`
+    of `dipole.pbd_table`. (Nesting a vmap over the indices around `dipole.pbd_tables`'
+    vmap over channels gave, under JAX 0.10 on the CPU, the multiple-scattering table of
+    the first index for every index: milk inside glass got the table of milk in air;
+    tests/test_render_pbd.py checks the tables against direct evaluation.)"""
+    nm, nk = ior.shape[0], n_out.shape[0]
+    eta = (ior[:, None] / n_out[None, :]).reshape(-1)  # (nm * nk,)
+    g = jnp.broadcast_to(g, (nm, 3))
+
+    def one(g):
+        gg = jnp.broadcast_to(g[:, None, 0], (nm, nk)).reshape(-1)
+        t = jax.vmap(dipole.pbd_table)(eta, gg)
+        return jax.tree_util.tree_map(
+            lambda x: jnp.broadcast_to(x.reshape((nm, nk, 1) + x.shape[1:]), (nm, nk, 3) + x.shape[1:]), t)
+
+    def three(g):
+        e3 = jnp.repeat(eta, 3)
+        g3 = jnp.broadcast_to(g[:, None, :], (nm, nk, 3)).reshape(-1)
+        t = jax.vmap(dipole.pbd_table)(e3, g3)
+        return jax.tree_util.tree_map(lambda x: x.reshape((nm, nk, 3) + x.shape[1:]), t)
+
+    return jax.lax.cond(jnp.all(g == g[:, :1]), one, three, g)
 
 
 def attach_tables(scene: Scene) -> Scene:
