@@ -3,7 +3,7 @@ references, and its time, per scene; and the error of each model against its ren
 
     python benchmarks/ladder.py [--spp 64] [--sss-samples 16] [--walk-spp 256] [--passes 8]
                                 [--models dipole,dipole+ss,pbd,random_walk]
-                                [--scenes milk_sphere,marble_scales,...] [--plots] [--quick]
+                                [--scenes milk_sphere,marble_scales,...] [--plots] [--replot] [--quick]
 
 Each scene renders at 1/8 resolution (its pixels are 8x8 block averages of a full
 render, box filter) and is compared with the 8x8-pooled reference in tests/data/
@@ -112,8 +112,8 @@ def plot(name, res, noise, quick):
                        label=f"{model} ({pts[0]['spp']}-{pts[-1]['spp']} spp)")
         axes[1].loglog(t, [100 * max(abs(p["mean"]), 1e-3) for p in pts], mk + "-", color=col, ms=4,
                        label=f"{model} (last {100 * pts[-1]['mean']:+.1f} %)")
+    axes[0].axhline(100 * noise, color="k", lw=0.8, ls="--", label=f"reference noise per block ({100 * noise:.1f} %)")
     for ax in axes:
-        ax.axhline(100 * noise, color="k", lw=0.8, ls="--", label=f"reference noise per block ({100 * noise:.1f} %)")
         ax.set_xlabel("render time, s (one device of a shared 2-core CPU)", fontsize=8)
         ax.grid(True, which="both", lw=0.3)
         ax.legend(fontsize=7)
@@ -135,7 +135,15 @@ def main(argv=None):
     ap.add_argument("--scenes", default=",".join(SCENES))
     ap.add_argument("--plots", action="store_true", help="draw docs/ladder_error_vs_time_<scene>.png")
     ap.add_argument("--quick", action="store_true", help="a smoke run: 2 spp, 2 sss samples, milk_sphere only")
+    ap.add_argument("--replot", action="store_true", help="redraw the plots from the last run's benchmarks/out/ladder.json")
     args = ap.parse_args(argv)
+    if args.replot:
+        with open(C.out_path("quick_ladder.json" if args.quick else "ladder.json")) as f:
+            out = json.load(f)
+        for name in PLOT_SCENES:
+            if name in out:
+                print("wrote", plot(name, out[name]["models"], out[name]["noise"], args.quick))
+        return
     models = args.models.split(",")
     names = args.scenes.split(",")
     if args.quick:
