@@ -1,7 +1,7 @@
 """The model ladder, measured: each translucent model's error against Mitsuba 3's volumetric
 references, and its time, per scene; and the error of each model against its render time.
 
-    python benchmarks/ladder.py [--spp 64] [--sss-samples 16] [--walk-spp 256] [--passes 8]
+    python benchmarks/ladder.py [--spp 64] [--sss-samples 16] [--walk-spp 256] [--passes 4]
                                 [--models dipole,dipole+ss,pbd,random_walk]
                                 [--scenes milk_sphere,marble_scales,...] [--plots] [--replot] [--quick]
 
