@@ -217,6 +217,7 @@ CAMERA_KEYS = ("eye", "look_at", "up", "fov", "width", "height")
 RENDER_KEYS = (
     "spp", "max_depth", "light_samples", "sss_samples", "single_samples", "seed",
     "sampler", "branching", "chunk_size", "transport", "mis", "walk_events",
+    "walk_nee",
 )
 LIGHT_KEYS = {
     "point": ("position", "intensity"),
@@ -256,6 +257,7 @@ def validate_settings(settings: RenderSettings, source: str = "") -> RenderSetti
     _integer(settings.max_depth, source, where, "max_depth", minimum=0)
     _integer(settings.walk_events, source, where, "walk_events", minimum=1, maximum=INT32_MAX)
     _integer(settings.seed, source, where, "seed", minimum=0)
+    _bool(settings.walk_nee, source, where, "walk_nee")
     for key, valid in (("sampler", SAMPLERS), ("branching", BRANCHING), ("transport", TRANSPORTS), ("mis", MIS)):
         value = getattr(settings, key)
         if not isinstance(value, str) or value not in valid:

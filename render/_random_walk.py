@@ -55,23 +55,26 @@ import numpy as np
 import dipole
 
 from . import _media
-from ._geometry import dot, layout, lookup, nearest_hit, safe_sqrt
+from ._geometry import dot, layout, lookup, nearest_hit, safe_sqrt, slot_normal
 from ._integrator import Event, Path, _pick, interact
-from ._sampling import onb, uniform
+from ._sampling import onb, uniform, uniform_cone
 from ._scene import Scene, Structure
 
 DIM_WALK = 1 << 20  # walk iteration k uses dimensions DIM_WALK + 6 k + (1..5); a walk's channel DIM_WALK + 6 k0
+DIM_WALK_NEE = 3 << 22  # iteration k's light samples: DIM_WALK_NEE + 2 K k + (0..2K-1), K = n_area_samples
 _NO_PRIORITY = np.iinfo(np.int32).min
 
 
 class WalkStats(NamedTuple):
     """Per path: scattering events so far, walk iterations so far (scattering events
-    and surface events; they index the random numbers) and the throughput dropped by
-    the event cap (3,)."""
+    and surface events; they index the random numbers), the throughput dropped by
+    the event cap (3,), and the exclusion flag of next-event estimation to sphere lights
+    and the environment (`nee`, see `exclusion`)."""
 
     events: jnp.ndarray
     iters: jnp.ndarray
     capped: jnp.ndarray
+    nee: jnp.ndarray  # () bool: the sphere light or environment this path meets next adds nothing
 
 
 class Media(NamedTuple):
@@ -99,7 +102,30 @@ def random_walk_slots(structure: Structure) -> np.ndarray:
 
 
 def empty_stats(scene: Scene, n: int) -> WalkStats:
-    return WalkStats(jnp.zeros((n,), jnp.int32), jnp.zeros((n,), jnp.int32), jnp.zeros((n, 3), scene.dtype))
+    return WalkStats(jnp.zeros((n,), jnp.int32), jnp.zeros((n,), jnp.int32), jnp.zeros((n, 3), scene.dtype),
+                     jnp.zeros((n,), bool))
+
+
+def area_nee(scene: Scene) -> bool:
+    """Whether the walk does next-event estimation to sphere lights and the environment
+    (static): `walk_nee` is on, the scene has such a light and some random-walk medium
+    is bounded by a sphere or a plane (where the refracted connection is found)."""
+    if not scene.settings.walk_nee:
+        return False
+    if scene.sphere_lights.radius.shape[0] == 0 and not scene.has_environment:
+        return False
+    lay = layout(scene.structure)
+    return any(int(lay.kind[s]) in (0, 1) for s in np.flatnonzero(random_walk_slots(scene.structure)))
+
+
+def n_area_samples(scene: Scene) -> int:
+    """Light samples of `_nee` at one scattering vertex: one per sphere light and one for
+    the environment (two random numbers each). Not `light_samples`: a walk has many
+    vertices (about 20 per path on milk_sphere), which average the light samples already,
+    and each sample's refracted connection costs tens of ray queries."""
+    if not area_nee(scene):
+        return 0
+    return scene.sphere_lights.radius.shape[0] + int(scene.has_environment)
 
 
 def media(scene: Scene) -> Media:
@@ -138,11 +164,15 @@ def _scatter_direction(d, cos_t, u_phi):
     return sin_t * jnp.cos(phi) * s + sin_t * jnp.sin(phi) * t + cos_t * d
 
 
-def _nee(scene: Scene, table, med: Media, x, d, i, inside):
+def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
     """Next-event estimate at the scattering vertex x inside medium row i, for a path
-    travelling along d (3,): the radiance scattered back along -d by point and
-    directional lights through the refracting boundary, per unit of the throughput that
-    reaches x times the flight weight (sigma_s e^(-sigma_t t) / pdf):
+    travelling along d (3,): the radiance scattered back along -d by the lights through
+    the refracting boundary, per unit of the throughput that reaches x times the flight
+    weight (sigma_s e^(-sigma_t t) / pdf). Returns (L (3,), armed): `armed` says that
+    sphere lights and the environment were estimated here (the path's exclusion flag,
+    `exclusion`).
+
+    Point and directional lights (no path can hit them):
 
         L = sum_lights I T(cos_out) G / eta^2 e^(-sigma_t |p - x|) V(p -> light) p_HG(cos)
 
@@ -154,15 +184,39 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside):
     and cos the cosine between the light's propagation direction -d_in and -d. On a
     sphere or a plane (half-space) the connection is exact; inside a cylinder it is not
     found and the estimate is 0 (paths still find sphere lights and the environment by
-    themselves; point and directional lights then light nothing inside it). Sphere
-    lights and the environment are left to the paths (no connection, no double count)."""
+    themselves; point and directional lights then light nothing inside it).
+
+    Sphere lights and the environment (`area_nee`; `u` (K, 2) uniforms, K =
+    `n_area_samples`), `light_samples` samples each:
+
+    * a sphere light of radius rho and radiance L_e: a point y uniform in area on the
+      cap of the light that faces the boundary (on a sphere of centre c and radius R:
+      n_y . (c - c_l) / |c - c_l| > (rho - R) / |c - c_l|, the points whose tangent plane
+      leaves some of the boundary in front; the whole light for a plane), pdf 1 / A_cap;
+      a patch dA_y of it is a point source of intensity L_e cos_y dA_y towards p, so the
+      sample adds L_e A_cap T G cos_y / eta^2 e^(-sigma_t |p - x|) V p_HG (cos_y between
+      n_y and y -> p; `_connect.area_factor`);
+    * the environment of radiance L_env: a direction w uniform on the sphere (on the
+      hemisphere above a plane), connected as a directional light travelling along -w,
+      L_env 4 pi (2 pi) T G / eta^2 e^(-sigma_t |p - x|) V p_HG;
+
+    every refracted connection is summed (on a sphere, both stationary points of the
+    optical path, `_connect.sphere_point_all`), and V is the shadow ray of path
+    transport (`_path.shadow`): blocked by every surface but index-matched and
+    pass-through dielectric ones, with their media's Beer-Lambert attenuation. That is
+    exactly the path space of a walk that leaves x, flies straight to the boundary,
+    refracts out and meets the light or escapes with nothing in between but such
+    surfaces: those paths add nothing when they arrive (`exclusion`). Not armed (0)
+    inside a cylinder or where the medium beyond the boundary is a random-walk medium
+    too."""
     from . import _connect
     from ._lights import transmittance, visible
 
     dt = scene.dtype
     pl, dl = scene.point_lights, scene.directional_lights
-    if pl.position.shape[0] + dl.direction.shape[0] == 0:
-        return jnp.zeros(3, dt)
+    K = n_area_samples(scene)
+    if pl.position.shape[0] + dl.direction.shape[0] == 0 and K == 0:
+        return jnp.zeros(3, dt), jnp.asarray(False)
     lay = layout(scene.structure)
     slot = med.slot[i]
     kind = lookup(lay.kind, slot, -1)
@@ -173,14 +227,21 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside):
     s_t, g = med.sigma_t[i], med.g[i]
     rw_kinds = {int(lay.kind[s]) for s in np.flatnonzero(random_walk_slots(scene.structure))}
 
-    def connect(point_fn_sphere, point_fn_plane, target):
+    def connect(point_fn_sphere, point_fn_plane, target, width=None):
+        """The connection through the boundary of x's medium; with `width` (static) the
+        sphere's connections are all of them (a leading axis) and a plane's is padded
+        to the same width with invalid copies."""
         conns = []
         if 0 in rw_kinds:
             k = jnp.clip(kidx, 0, lay.counts[0] - 1)
             conns.append((kind == 0, point_fn_sphere(x, target, scene.spheres.center[k], scene.spheres.radius[k], eta)))
         if 1 in rw_kinds:
             k = jnp.clip(kidx, 0, lay.counts[1] - 1)
-            conns.append((kind == 1, point_fn_plane(x, target, scene.planes.point[k], scene.planes.normal[k], eta)))
+            c = point_fn_plane(x, target, scene.planes.point[k], scene.planes.normal[k], eta)
+            if width is not None:
+                c = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *([c] * width))
+                c = c._replace(valid=c.valid & (jnp.arange(width) == 0))
+            conns.append((kind == 1, c))
         if not conns:
             return None
         on, conn = conns[0]
@@ -211,7 +272,125 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside):
             if rw_kinds & {0, 1} else None
         if conn is not None:
             L = L + jnp.sum(dl.irradiance * jax.vmap(arriving)(conn), axis=0)
-    return L
+    if K == 0:
+        return L, jnp.asarray(False)
+
+    from ._integrator import _refract
+    from ._path import shadow
+
+    armed = ((kind == 0) & (0 in rw_kinds)) | ((kind == 1) & (1 in rw_kinds))
+    armed = armed & ~current(med, table, outside)[1]
+    width = 2 if 0 in rw_kinds else 1
+    false = jnp.asarray(False)
+
+    def first_is_boundary(d_in):
+        """Whether the ray from x along d_in meets the medium's own boundary first."""
+        h = nearest_hit(scene, x, d_in, jnp.asarray(-1, jnp.int32), false)
+        return h.slot == slot, h
+
+    used = 0
+    sl = scene.sphere_lights
+    ns = sl.radius.shape[0]
+    if ns:
+        used = ns
+        z_axis = jnp.asarray([0.0, 0.0, 1.0], dt)
+        cos_max = -jnp.ones((ns,), dt)
+        axis = jnp.broadcast_to(z_axis, (ns, 3))
+        if 0 in rw_kinds:  # the cap of each light that faces the boundary sphere
+            k0 = jnp.clip(kidx, 0, lay.counts[0] - 1)
+            c_b, r_b = scene.spheres.center[k0], scene.spheres.radius[k0]
+            v = c_b - sl.center
+            D = safe_sqrt(dot(v, v))
+            ok = D > 0
+            cap = jnp.clip(jnp.where(ok, (sl.radius - r_b) / jnp.where(ok, D, 1.0), -1.0), -1.0, 1.0)
+            cos_max = jnp.where(kind == 0, cap, cos_max)
+            axis = jnp.where((kind == 0) & ok[:, None], v / jnp.where(ok, D, 1.0)[:, None], axis)
+        n_y = uniform_cone(u[:ns, 0], u[:ns, 1], axis, cos_max)  # (ns, 3)
+        y = sl.center + sl.radius[:, None] * n_y
+        area = 2 * jnp.pi * sl.radius**2 * (1 - cos_max)  # (ns,)
+
+        def one_light(yy, nn, j):
+            conn = connect(_connect.sphere_point_all, _connect.plane_point, yy, width)
+
+            def arriving_point(c):
+                T = dipole.fresnel_transmittance(jnp.clip(c.cos_out, 0, 1), eta)
+                V = shadow(scene, table, c.p, c.d_out, c.dist_out, slot, false, outside, j)
+                ph = dipole.henyey_greenstein(dot(c.d_in, d), g)
+                f = T * _connect.area_factor(c, nn) * _connect.render_scale(eta) * jnp.exp(-s_t * c.dist_in) * V * ph
+                return jnp.where(c.valid & first_is_boundary(c.d_in)[0], f, 0.0)
+
+            return jnp.sum(jax.vmap(arriving_point)(conn), axis=0)
+
+        per = jax.vmap(one_light)(y, n_y, jnp.arange(ns))  # (ns, 3)
+        L = L + jnp.where(armed, jnp.sum(sl.radiance * area[:, None] * per, axis=0), 0.0)
+    if scene.has_environment:
+        # a direction from x by Henyey-Greenstein with the (frozen) mean g, straight to
+        # the boundary, refracted out (Fresnel transmittance, 0 past the critical angle)
+        g_s = jnp.mean(med.g_sampling[i])
+        ue = u[used]
+        cos_th = dipole.sample_phase_cosine(0.0, ue[0], jnp.full((3,), g_s, dt))
+        d_in = _scatter_direction(d, cos_th, ue[1])
+        own, h = first_is_boundary(d_in)
+        p = x + jnp.where(own, h.t, 0.0) * d_in
+        nrm = slot_normal(scene, p, slot, h.part)
+        cos_i = dot(d_in, nrm)
+        n_in = med.ior[i]
+        R, cos_t, _ = dipole.fresnel_dielectric(jnp.abs(cos_i), n_out / n_in)
+        w_out = _refract(d_in, -nrm, n_in / n_out, jnp.abs(cos_i), cos_t)
+        V = shadow(scene, table, p, w_out, jnp.asarray(jnp.inf, dt), slot, false, outside, -1)
+        ratio = dipole.henyey_greenstein(cos_th, g) / dipole.henyey_greenstein(cos_th, g_s)
+        f = (1 - R) * jnp.exp(-s_t * jnp.where(own, h.t, 0.0)) * V * ratio
+        L = L + jnp.where(armed & own & (cos_i > 0), scene.environment.radiance * f, 0.0)
+    return L, armed
+
+
+def exclusion(scene: Scene, table, before: Path, after: Path, ws: WalkStats):
+    """Apply and update the exclusion flag of next-event estimation across one
+    interaction of a path outside random-walk media. Returns (after, ws).
+
+    `_nee` at a scattering vertex x already estimates every path that leaves x, flies
+    straight to the medium's boundary, refracts out and then meets a sphere light or
+    escapes to the environment with nothing in between but index-matched or pass-through
+    dielectric surfaces. So that such paths count once, `walk` sets ``ws.nee`` at every
+    scattering vertex where `_nee` was armed and keeps it only through the refraction out
+    of the medium's own boundary (cleared by an internal reflection or any other surface,
+    and by a refraction into another random-walk medium). After the walk, a caller's
+    bounce step (from `before`, the path as the walk left it, to `after`, the path its
+    interaction returns) must then
+
+    1. discard the emission that interaction adds (a sphere light hit or an escape to
+       the environment) wherever ``ws.nee`` is set: here ``after.L = before.L``, since
+       emission is all that the Whitted step adds to L; path transport would weight its
+       emitted term by ``1 - ws.nee`` (also at a diffuse vertex's BSDF-sampled hit, which
+       cannot have the flag: the flag is cleared there);
+    2. keep the flag only if the surface that interaction meets is an index-matched or a
+       pass-through dielectric one (`passes_exclusion`, evaluated on `before`), and the
+       path lives on.
+
+    A step outside the walk (no random-walk medium) needs nothing: ``ws.nee`` is False
+    there after the first surface."""
+    keep = passes_exclusion(scene, table, before)
+    after = after._replace(L=jnp.where(ws.nee, before.L, after.L))
+    return after, ws._replace(nee=ws.nee & keep & after.alive)
+
+
+def passes_exclusion(scene: Scene, table, st: Path):
+    """Whether the surface the path's ray meets next keeps the exclusion flag: a
+    dielectric surface the shadow ray of `_nee` passes (`_path.shadow`): inside a
+    higher-priority solid (no interface), or with the same index and extinction on both
+    sides. Lights, the environment and every other surface: False."""
+    lay = layout(scene.structure)
+    S = lay.n_slots
+    if not scene.structure.has("dielectric"):
+        return jnp.zeros((), bool)
+    hit = nearest_hit(scene, st.o, st.d, st.last, st.inward)
+    s = jnp.clip(hit.slot, 0, max(S - 1, 0))
+    diel = (hit.slot >= 0) & (hit.slot < S) & (lookup(lay.mtype, s, -1) == 2)
+    m = lookup(lay.medium, s, -1)
+    iface = _media.is_interface(table, st.inside, m)
+    n1, e1 = _media.current(table, st.inside)
+    n2, e2 = _media.current(table, _media.toggled(st.inside, m))
+    return diel & (~iface | ((n1 == n2) & jnp.all(e1 == e2)))
 
 
 def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, seed, pid):
@@ -221,6 +400,8 @@ def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, se
     it is."""
     sg = jax.lax.stop_gradient
     cap = scene.settings.walk_events
+    K = n_area_samples(scene)
+    lay = layout(scene.structure)
     max_iters = 4 * cap + 64  # surface events between scatterings are bounded too
 
     def in_walk(st):
@@ -258,7 +439,11 @@ def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, se
         capped = scatter & survive & (events >= cap)
         # next-event estimation at x: flight weight with the balance over the flight only
         m_fl = jnp.mean(ratios * dens_fl)
-        L_nee = _nee(scene, table, med, x, st.d, i, st.inside)
+        u_nee = None
+        if K:
+            dims = DIM_WALK_NEE + jnp.uint32(2 * K) * ws.iters.astype(jnp.uint32) + jnp.arange(2 * K, dtype=jnp.uint32)
+            u_nee = uniform(seed, pid, dims, scene.dtype).reshape(K, 2)
+        L_nee, armed = _nee(scene, table, med, x, st.d, i, st.inside, u_nee)
         sc = st._replace(o=x, d=d_new, thr=thr_sc, last=jnp.asarray(-1, jnp.int32), inward=jnp.asarray(False),
                          alive=survive & ~capped,
                          L=st.L + st.thr * f_fl / jnp.where(m_fl > 0, m_fl, 1.0) * L_nee)
@@ -279,11 +464,23 @@ def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, se
         ev_w = jnp.where(it.ev_translucent, it.ev.w * w_t, it.ev.w)
         ev_s = _pick(new_ev, it.ev._replace(w=ev_w), ev)
 
+        # the exclusion flag (`exclusion`): set where _nee estimated sphere lights and the
+        # environment, kept through a pass-through surface inside the medium and through
+        # the refraction out of its own boundary into a medium that is no random walk
+        if K:
+            s_hit = jnp.clip(hit.slot, 0, max(lay.n_slots - 1, 0))
+            m_hit = lookup(lay.medium, s_hit, -1)
+            on_surf = (hit.slot >= 0) & (hit.slot < lay.n_slots)
+            through = on_surf & (m_hit >= 0) & ~_media.is_interface(table, st.inside, m_hit)
+            out = ~take_r & it.branch & (hit.slot == med.slot[i]) & ~current(med, table, nxt.inside)[1]
+            nee2 = jnp.where(scatter, armed, ws.nee & (through | out))
+        else:
+            nee2 = ws.nee
         st2 = _pick(scatter, sc, nxt)
         ev2 = _pick(scatter, ev, ev_s)
         thr_s2 = jnp.where(scatter, thr_s * w_f / q_safe, thr_s * dens_p / m_p)
         ratios2 = jnp.where(scatter, ratios_sc, ratios_p)
-        ws2 = WalkStats(events, ws.iters + 1, ws.capped + jnp.where(capped, thr_sc, 0.0))
+        ws2 = WalkStats(events, ws.iters + 1, ws.capped + jnp.where(capped, thr_sc, 0.0), nee2)
         return st2, ev2, ws2, k + 1, thr_s2, ratios2, u_ch
 
     one = jnp.ones(3, scene.dtype)
@@ -298,7 +495,11 @@ def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, se
 
 def step(scene: Scene, table, st: Path, ev: Event, ws: WalkStats, seed, pid, b, random_step):
     """One bounce step of a camera path in a scene with random-walk media: the walk
-    through the medium the path is in (if any), then `random_step`."""
+    through the medium the path is in (if any), then `random_step` (whose emission a
+    path that left a scattering vertex with next-event estimation does not add:
+    `exclusion`)."""
     st, ev, ws = walk(scene, table, media(scene), st, ev, ws, seed, pid)
-    st, ev = random_step(scene, table, st, ev, seed, pid, b)
-    return st, ev, ws
+    nxt, ev = random_step(scene, table, st, ev, seed, pid, b)
+    if area_nee(scene):
+        nxt, ws = exclusion(scene, table, st, nxt, ws)
+    return nxt, ev, ws

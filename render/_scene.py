@@ -82,6 +82,10 @@ class RenderSettings:
     # hard cap on the scattering events of one path in random-walk media; a path that
     # reaches it is dropped and its throughput counted (render(..., aovs=True)["walk_capped"])
     walk_events: int = 4096
+    # next-event estimation to sphere lights and the environment from the scattering
+    # vertices of random-walk media through their refracting boundary (render._random_walk);
+    # False: those lights are found only by the paths that leave the medium
+    walk_nee: bool = True
 
     def replace(self, **changes) -> "RenderSettings":
         return dataclasses.replace(self, **changes)
