@@ -30,10 +30,18 @@ runs before the path's next bounce step and follows it until it leaves:
   times the brightest light; the measured effect is in docs/benchmarks.md).
 
 Light reaches the medium along the camera path (paths that leave it find sphere lights
-and the environment by themselves) and, from point and directional lights, which no path
-can hit, by next-event estimation at every scattering vertex through the refracting
-boundary (`_nee`: manifold next-event estimation on spheres and planes; a straight
-shadow ray through a smooth dielectric would be wrong).
+and the environment by themselves) and by next-event estimation at every scattering
+vertex through the refracting boundary (`_nee`; a straight shadow ray through a smooth
+dielectric would be wrong): from point and directional lights, which no path can hit,
+by manifold next-event estimation on spheres and planes; and, with ``[render] walk_nee``
+(default true), from sphere lights (a point sampled on the light, the same refracted
+connection) and the environment (a direction sampled from the phase function, straight
+to the boundary and refracted out), in media bounded by a sphere or a plane. The paths
+that this estimate covers (straight from the scattering vertex to the boundary, out,
+and on to the light through nothing but index-matched or pass-through surfaces) add
+nothing when they arrive; a flag carried with the walk state marks them (`exclusion`).
+Inside a capped cylinder the walk has no next-event estimate (its paths find sphere
+lights and the environment by themselves).
 
 Sampling coefficients: the material's own (stop-gradient), or with
 `Scene.with_frozen_sampling` the frozen copy; the path weight carries the ratio to the
