@@ -357,9 +357,9 @@ def exclusion(scene: Scene, table, before: Path, after: Path, ws: WalkStats):
     interaction of a path outside random-walk media. Returns (after, ws).
 
     `_nee` at a scattering vertex x already estimates every path that leaves x, flies
-    straight to the medium's boundary, refracts out and then meets a sphere light or
-    escapes to the environment with nothing in between but index-matched or pass-through
-    dielectric surfaces. So that such paths count once, `walk` sets ``ws.nee`` at every
+    straight to the medium's boundary (the first surface it meets), refracts out and
+    then meets a sphere light or escapes to the environment with nothing in between but
+    index-matched or pass-through dielectric surfaces. So that such paths count once, `walk` sets ``ws.nee`` at every
     scattering vertex where `_nee` was armed and keeps it only through the refraction out
     of the medium's own boundary (cleared by an internal reflection or any other surface,
     and by a refraction into another random-walk medium). After the walk, a caller's
@@ -409,7 +409,6 @@ def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, se
     sg = jax.lax.stop_gradient
     cap = scene.settings.walk_events
     K = n_area_samples(scene)
-    lay = layout(scene.structure)
     max_iters = 4 * cap + 64  # surface events between scatterings are bounded too
 
     def in_walk(st):
@@ -473,15 +472,12 @@ def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, se
         ev_s = _pick(new_ev, it.ev._replace(w=ev_w), ev)
 
         # the exclusion flag (`exclusion`): set where _nee estimated sphere lights and the
-        # environment, kept through a pass-through surface inside the medium and through
-        # the refraction out of its own boundary into a medium that is no random walk
+        # environment, kept only through the refraction out of the medium's own boundary
+        # (the first surface on the way: _nee's legs x -> p meet it first) into a medium
+        # that is no random walk
         if K:
-            s_hit = jnp.clip(hit.slot, 0, max(lay.n_slots - 1, 0))
-            m_hit = lookup(lay.medium, s_hit, -1)
-            on_surf = (hit.slot >= 0) & (hit.slot < lay.n_slots)
-            through = on_surf & (m_hit >= 0) & ~_media.is_interface(table, st.inside, m_hit)
             out = ~take_r & it.branch & (hit.slot == med.slot[i]) & ~current(med, table, nxt.inside)[1]
-            nee2 = jnp.where(scatter, armed, ws.nee & (through | out))
+            nee2 = jnp.where(scatter, armed, ws.nee & out)
         else:
             nee2 = ws.nee
         st2 = _pick(scatter, sc, nxt)
