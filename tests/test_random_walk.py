@@ -71,8 +71,10 @@ def _mean_and_error(img):
 def test_furnace_grey_medium_is_the_environment_exactly():
     # sigma_a = 0, grey: every walk weight is exactly 1 and every path escapes, so every
     # pixel is the environment radiance with no noise at all (index-matched or not)
+    # (the walk alone: next-event estimation, tests/test_random_walk_nee.py, gives the
+    # same image in expectation, with noise)
     for ior, g in ((1.0, 0.0), (1.5, 0.7), (1.3, -0.5)):
-        scene = _scene(_medium(0.0, 1.5, g=g, ior=ior), SPHERE, env=0.7)
+        scene = _scene(_medium(0.0, 1.5, g=g, ior=ior), SPHERE, env=0.7, walk_nee=False)
         img = np.asarray(_render(scene, jax.random.key(0)))
         np.testing.assert_allclose(img, 0.7, rtol=2e-5)
 

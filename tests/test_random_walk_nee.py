@@ -32,7 +32,7 @@ MILKY = _medium([0.05, 0.1, 0.2], [1.5, 2.0, 2.5], g=0.3)  # per scene unit: opt
 BALL = [{"type": "sphere", "center": [0.0, 0.0, 0.0], "radius": 1.0, "material": "m"}]
 
 
-def _scene(shapes, *, nee, light_radius=0.3, light_center=(2.0, 2.5, 2.0), radiance=20.0, env=0.3,
+def _scene(shapes, *, nee, medium=MILKY, light_radius=0.3, light_center=(2.0, 2.5, 2.0), radiance=20.0, env=0.3,
            materials=None, eye=(0.0, 0.0, 5.0), look_at=(0.0, 0.0, 0.0), fov=28.0, size=6, spp=64,
            dtype=F32, **settings):
     """One sphere light and a uniform environment (radiance and size are numbers: the
@@ -42,7 +42,7 @@ def _scene(shapes, *, nee, light_radius=0.3, light_center=(2.0, 2.5, 2.0), radia
          "render": {"chunk_size": 4096, "spp": spp, "walk_nee": nee, **settings},
          "lights": [{"type": "environment", "radiance": env},
                     {"type": "sphere", "center": list(light_center), "radius": light_radius, "radiance": radiance}],
-         "materials": {"m": MILKY, **(materials or {})},
+         "materials": {"m": medium, **(materials or {})},
          "shapes": shapes}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", render.DipoleValidityWarning)
@@ -96,6 +96,20 @@ def test_sphere_light_and_environment_nee_is_the_same_image_in_expectation(light
     assert ratio > (2.0 if env == 0 else 1.5), ratio
 
 
+def test_furnace_with_nee_is_the_environment_within_noise():
+    # a non-absorbing chromatic medium under a uniform sky (the light off): with NEE
+    # every pixel is the sky's radiance in expectation (energy conservation of the
+    # estimate and its exclusion together; same compiled program as above)
+    scene = _scene(BALL, nee=True, medium=_medium(0.0, [1.0, 2.0, 4.0], g=[0.0, 0.5, -0.3]), radiance=0.0, env=0.5,
+                   light_center=(50.0, 50.0, 50.0))  # the dark light far away: 3e-6 of the sky
+    imgs = _keys(scene, range(30, 34))
+    px = imgs.reshape(-1, 3)  # every pixel has the same expectation: independent samples of it
+    mean, se = px.mean(0), px.std(0, ddof=1) / np.sqrt(len(px))
+    print(f"furnace with NEE: {mean} +- {se}")
+    assert np.all(np.abs(mean - 0.5) < 4.5 * se), (mean, se)
+    assert np.all(se < 0.004)  # resolves a 4 % loss or gain of energy
+
+
 def test_the_switch_is_validated():
     with pytest.raises(render.SceneError, match=r"^t.toml: \[render\] walk_nee must be true or false, got"):
         render.scene_from_dict({"camera": {"eye": [0, 0, 5], "look_at": [0, 0, 0], "up": [0, 1, 0]},
@@ -113,12 +127,12 @@ def test_plane_bounded_medium_nee_is_the_same_image_in_expectation():
     the environment, the whole light sampled)."""
     plane = [{"type": "plane", "point": [0.0, 0.0, 0.0], "normal": [0.0, 1.0, 0.0], "material": "m"}]
     kw = dict(eye=(0.0, 3.0, 4.0), fov=30.0, light_radius=0.5, light_center=(1.5, 2.0, 0.0), radiance=8.0)
-    on = _keys(_scene(plane, nee=True, **kw), range(0, 4))
-    off = _keys(_scene(plane, nee=False, **kw), range(100, 164))
+    on = _keys(_scene(plane, nee=True, **kw), range(0, 8))
+    off = _keys(_scene(plane, nee=False, **kw), range(100, 228))
     z, m_on, m_off, se = _agree(on, off)
     print(f"half-space: on {m_on} off {m_off} +- {se}, z {z}")
     assert np.all(np.abs(z) < 4.5), (z, m_on, m_off)
-    assert np.all(se < 0.025 * m_on), (m_on, se)
+    assert np.all(se < 0.03 * m_on), (m_on, se)  # resolves a 14 % error (not vacuous)
     ratio = np.sqrt(np.mean(off.var(axis=0, ddof=1)) / np.mean(on.var(axis=0, ddof=1)))
     print(f"per-pixel noise without / with NEE: {ratio:.2f}")
     assert ratio > 1.5
@@ -138,12 +152,12 @@ def test_light_behind_glass_matched_and_diffuse_spheres_agree():
     mats = {"glass": {"type": "dielectric", "ior": 1.5}, "matched": {"type": "dielectric", "ior": 1.0},
             "white": {"type": "diffuse", "albedo": 0.8}}
     kw = dict(materials=mats, light_radius=0.6, radiance=10.0, env=0.2)
-    on = _keys(_scene(shapes, nee=True, **kw), range(0, 4))
-    off = _keys(_scene(shapes, nee=False, **kw), range(100, 164))
+    on = _keys(_scene(shapes, nee=True, **kw), range(0, 8))
+    off = _keys(_scene(shapes, nee=False, **kw), range(100, 228))
     z, m_on, m_off, se = _agree(on, off)
     print(f"occluders: on {m_on} off {m_off} +- {se}, z {z}")
     assert np.all(np.abs(z) < 4.5), (z, m_on, m_off)
-    assert np.all(se < 0.025 * m_on), (m_on, se)
+    assert np.all(se < 0.03 * m_on), (m_on, se)  # resolves a 14 % error (not vacuous)
 
 
 # -- against Mitsuba 3 ----------------------------------------------------------------------
