@@ -5,7 +5,7 @@ one run: render time, scattering events per second, block noise (from two indepe
 renders) and the time to 2 % relative noise per 8x8 block (noise falls as
 1/sqrt(time)).
 
-    python benchmarks/random_walk_nee.py [SPP_ON] [SPP_OFF] [--chunk RAYS]
+    python benchmarks/random_walk_nee.py [SPP_ON] [SPP_OFF]
 
 One process, one device; times after compilation (the second and third renders).
 """
@@ -24,7 +24,10 @@ import render
 args = [a for a in sys.argv[1:] if not a.startswith("--")]
 SPP_ON = int(args[0]) if args else 8
 SPP_OFF = int(args[1]) if len(args) > 1 else 32
-CHUNK = int(sys.argv[sys.argv.index("--chunk") + 1]) if "--chunk" in sys.argv else 64
+# chunk sizes (camera rays): the walk's while loop runs a chunk as long as its longest
+# walk, so every lane pays for the NEE until the chunk's longest walk ends: narrow chunks
+CHUNKS_ON = (16, 64)
+CHUNK_OFF = 64
 
 aov = jax.jit(lambda s, k: render.render(s, k, aovs=True))
 
@@ -33,13 +36,13 @@ def image(out):
     return sum(np.asarray(out[c], np.float64) for c in ("specular", "diffuse", "diffusion", "single"))
 
 
-print(f"## milk_sphere, random walk, 24x24 (8x8 blocks of 192x192), chunk {CHUNK}, float32")
-print("| walk_nee | spp | compile (s) | render (s) | events/path | events/s | block noise | time to 2 % per block (s) |")
-print("|---|---|---|---|---|---|---|---|")
+print("## milk_sphere, random walk, 24x24 (8x8 blocks of 192x192), float32")
+print("| walk_nee | spp | chunk | compile (s) | render (s) | events/path | events/s | block noise | time to 2 % per block (s) |")
+print("|---|---|---|---|---|---|---|---|---|")
 rows = {}
-for nee, spp in ((True, SPP_ON), (False, SPP_OFF)):
+for nee, spp, chunk in [(True, SPP_ON, c) for c in CHUNKS_ON] + [(False, SPP_OFF, CHUNK_OFF)]:
     scene = render.load_scene("examples/scenes/milk_sphere.toml", dtype=jnp.float32, sss_model="random_walk",
-                              spp=spp, chunk_size=CHUNK, walk_nee=nee).with_camera(width=24, height=24)
+                              spp=spp, chunk_size=chunk, walk_nee=nee).with_camera(width=24, height=24)
     t0 = time.perf_counter()
     jax.block_until_ready(aov(scene, jax.random.key(0)))
     tc = time.perf_counter() - t0
@@ -53,8 +56,10 @@ for nee, spp in ((True, SPP_ON), (False, SPP_OFF)):
     ev = float(np.mean(a["walk_events"]))
     noise = np.sqrt(np.mean((ia - ib) ** 2) / 2) / np.mean(0.5 * (ia + ib))
     t2pct = t * (noise / 0.02) ** 2
-    rows[nee] = (t2pct, float(np.mean(0.5 * (ia + ib))))
-    print(f"| {'on' if nee else 'off'} | {spp} | {tc:.0f} | {t:.2f} | {ev:.1f} | {ev * 24 * 24 * spp / t:.3g} | "
+    best = rows.get(nee)
+    if best is None or t2pct < best[0]:
+        rows[nee] = (t2pct, float(np.mean(0.5 * (ia + ib))))
+    print(f"| {'on' if nee else 'off'} | {spp} | {chunk} | {tc:.0f} | {t:.2f} | {ev:.1f} | {ev * 24 * 24 * spp / t:.3g} | "
           f"{100 * noise:.1f} % | {t2pct:.0f} |", flush=True)
-print(f"\ntime to 2 % per block, off / on: {rows[False][0] / rows[True][0]:.1f}x; "
+print(f"\ntime to 2 % per block, off / on (best chunk each): {rows[False][0] / rows[True][0]:.2f}x; "
       f"mean image on / off - 1: {rows[True][1] / rows[False][1] - 1:+.3f} (noise of both)")

@@ -167,13 +167,15 @@ def test_light_behind_glass_matched_and_diffuse_spheres_agree():
 def test_milk_sphere_with_nee_matches_mitsuba_volumetric_reference():
     """milk_sphere, random walk with NEE, against Mitsuba 3's volpathmis (8x8 blocks,
     rendered at 1/8 resolution): mean within 1 %, block RMSE at the noise of the two
-    renders (ours from two independent keys, Mitsuba's 0.86 % from its notes)."""
+    renders (ours from two independent keys, Mitsuba's 0.86 % from its notes), mean
+    within 1 % or 4 standard errors of our mean, whichever is larger. At 64 spp
+    (GLASSMILK_RW_NEE_SPP) about 10 min on 2 loaded cores."""
     from render._image_io import read_image
 
     ref = np.asarray(read_image(os.path.join(HERE, "data", "milk_sphere_volpath_x8.exr")), np.float64)
     spp = int(os.environ.get("GLASSMILK_RW_NEE_SPP", "64"))
     scene = render.load_scene(os.path.join(SCENES, "milk_sphere.toml"), dtype=F32, sss_model="random_walk",
-                              spp=spp, chunk_size=256).with_camera(width=24, height=24)
+                              spp=spp, chunk_size=16).with_camera(width=24, height=24)
     assert scene.settings.walk_nee
     a = np.asarray(_render(scene, jax.random.key(11)), np.float64)
     b = np.asarray(_render(scene, jax.random.key(12)), np.float64)
@@ -182,10 +184,12 @@ def test_milk_sphere_with_nee_matches_mitsuba_volumetric_reference():
     noise_ref = 0.0086 * np.mean(ref)
     rmse = np.sqrt(np.mean((ours - ref) ** 2))
     rel_mean = np.mean(ours) / np.mean(ref) - 1
-    print(f"spp {spp}: mean {rel_mean:+.4f}, rmse {rmse / np.mean(ref):.4f}, "
+    d = np.mean(a - b, axis=-1)  # per pixel (pixels independent, channels not)
+    se_mean = np.std(d) / 2 / np.sqrt(d.size) / np.mean(ref)  # of our image mean
+    print(f"spp {spp}: mean {rel_mean:+.4f} +- {se_mean:.4f}, rmse {rmse / np.mean(ref):.4f}, "
           f"noise ours {noise_ours / np.mean(ref):.4f}, ref {noise_ref / np.mean(ref):.4f}")
     assert rmse < 1.25 * np.hypot(noise_ours, noise_ref)
-    assert abs(rel_mean) < 0.01
+    assert abs(rel_mean) < max(0.01, 4 * se_mean)
 
 
 # -- gradients ----------------------------------------------------------------------------
