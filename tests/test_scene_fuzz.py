@@ -142,7 +142,7 @@ VALID = {
     "ior": st.floats(0.5, 3.0), "radius": st.floats(0.01, 5), "mm_per_unit": st.floats(0.1, 10),
     "preset": st.sampled_from(["wholemilk", "skimmilk", "marble", "ketchup", "regular_milk"]),
     "single_scattering": st.booleans(),
-    "model": st.sampled_from(["dipole", "random_walk"]), "walk_events": st.integers(1, 64),
+    "model": st.sampled_from(["dipole", "random_walk"]), "walk_events": st.integers(1, 64), "walk_nee": st.booleans(),
     "checker": st.fixed_dictionaries({"albedo": _colour, "size": st.floats(0.1, 3)}),
     "priority": st.integers(-2, 2), "material": st.sampled_from(NAMES),
 }
