@@ -211,9 +211,13 @@ def _jvp(scene, key, x, t):
     return jax.jvp(lambda x: render.render(_set(scene, x), key), (x,), (t,))
 
 
+@pytest.mark.slow
 def test_frozen_sampling_gradients_with_nee_match_same_key_differences():
     """With frozen sampling and NEE the fixed-key render is still a smooth function of
-    sigma_a, sigma_s and g: the jvp equals the same-key central difference per pixel."""
+    sigma_a, sigma_s and g: the jvp equals the same-key central difference per pixel.
+    (tests/test_random_walk.py's gradient test, in the default run, has a sphere light
+    and the sky and so runs with NEE too; this one adds a larger light at 4x4, about
+    3 min on 2 loaded cores.)"""
     scene = _scene(BALL, nee=True, size=4, spp=2, dtype=F64, light_radius=0.6, walk_events=256)
     scene = scene.with_frozen_sampling()
     x0 = jnp.asarray(np.r_[np.log([0.05, 0.1, 0.2]), np.log([1.5, 2.0, 2.5]), 0.3], F64)
