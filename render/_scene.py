@@ -91,8 +91,10 @@ class RenderSettings:
     walk_events: int = 4096
     # next-event estimation to sphere lights and the environment from the scattering
     # vertices of random-walk media through their refracting boundary (render._random_walk);
-    # False: those lights are found only by the paths that leave the medium
-    walk_nee: bool = True
+    # False (default): those lights are found only by the paths that leave the medium. On
+    # a 2-core CPU it cuts milk_sphere's noise per sample 2.9x but costs 35x per event,
+    # so the same noise comes 4.4x later with it (docs/benchmarks.md)
+    walk_nee: bool = False
 
     def replace(self, **changes) -> "RenderSettings":
         return dataclasses.replace(self, **changes)

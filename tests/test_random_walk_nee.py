@@ -177,7 +177,7 @@ def test_milk_sphere_with_nee_matches_mitsuba_volumetric_reference():
     ref = np.asarray(read_image(os.path.join(HERE, "data", "milk_sphere_volpath_x8.exr")), np.float64)
     spp = int(os.environ.get("GLASSMILK_RW_NEE_SPP", "64"))
     scene = render.load_scene(os.path.join(SCENES, "milk_sphere.toml"), dtype=F32, sss_model="random_walk",
-                              spp=spp, chunk_size=16).with_camera(width=24, height=24)
+                              spp=spp, chunk_size=16).with_camera(width=24, height=24).with_settings(walk_nee=True)
     assert scene.settings.walk_nee
     a = np.asarray(_render(scene, jax.random.key(11)), np.float64)
     b = np.asarray(_render(scene, jax.random.key(12)), np.float64)
