@@ -235,7 +235,7 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
     s_t, g = med.sigma_t[i], med.g[i]
     rw_kinds = {int(lay.kind[s]) for s in np.flatnonzero(random_walk_slots(scene.structure))}
 
-    def connect(point_fn_sphere, point_fn_plane, target, width=None):
+    def connect(point_fn_sphere, point_fn_plane, target, width=None, eta=eta):
         """The connection through the boundary of x's medium; with `width` (static) the
         sphere's connections are all of them (a leading axis) and a plane's is padded
         to the same width with invalid copies."""
@@ -258,28 +258,43 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
             conn = _pick(on2, c2._replace(valid=c2.valid & on2), conn)
         return conn
 
-    def arriving(conn):
-        """Fresnel, geometry, attenuation, visibility and phase of one connection (3,)."""
-        T = dipole.fresnel_transmittance(jnp.clip(conn.cos_out, 0, 1), eta)
+    def arriving(conn, n_light):
+        """Fresnel, geometry, attenuation, visibility and phase of one connection (3,) to
+        a point or directional light in a medium of index n_light. Between the boundary
+        and the light the shadow ray is straight (`transmittance`: each further
+        interface's Fresnel at the angle Snell's invariant gives it, as for a flat wall),
+        so the connection is solved with the index ratio of the medium to the light's
+        medium (the thin-wall geometry: a glass shell around the milk bends the ray back
+        as it leaves), the boundary's own Fresnel is taken at the angle in the medium
+        just outside it, and the radiance scale is (n_light / n_in)^2. Without another
+        medium between (n_light = n_out) this is the single refraction exactly."""
+        from ._lights import snell_cos
+
+        cos_o, exists = snell_cos(jnp.clip(conn.cos_out, 0, 1), n_light, n_out)
+        T = jnp.where(exists, dipole.fresnel_transmittance(cos_o, eta), 0.0)
         if scene.structure.has("dielectric"):
             V = transmittance(scene, table, conn.p, conn.d_out, conn.dist_out, slot, jnp.asarray(False), outside, -1)
         else:
             V = jnp.where(visible(scene, conn.p, conn.d_out, conn.dist_out, slot, jnp.asarray(False), -1), 1.0, 0.0)
         ph = dipole.henyey_greenstein(dot(conn.d_in, d), g)
-        f = T * conn.G * _connect.render_scale(eta) * jnp.exp(-s_t * conn.dist_in) * V * ph
+        f = T * conn.G * _connect.render_scale(med.ior[i] / n_light) * jnp.exp(-s_t * conn.dist_in) * V * ph
         return jnp.where(conn.valid, f, 0.0)
 
+    from ._geometry import inside_media
+
     L = jnp.zeros(3, dt)
-    if pl.position.shape[0]:
-        conn = jax.vmap(lambda y: connect(_connect.sphere_point, _connect.plane_point, y))(pl.position) \
-            if rw_kinds & {0, 1} else None
+    if pl.position.shape[0] and rw_kinds & {0, 1}:
+        n_pl = jax.vmap(lambda y: _media.current(table, inside_media(scene, y))[0])(pl.position)
+        conn = jax.vmap(lambda y, n: connect(_connect.sphere_point, _connect.plane_point, y, eta=med.ior[i] / n))(
+            pl.position, n_pl)
         if conn is not None:
-            L = L + jnp.sum(pl.intensity * jax.vmap(arriving)(conn), axis=0)
-    if dl.direction.shape[0]:
-        conn = jax.vmap(lambda w: connect(_connect.sphere_direction, _connect.plane_direction, w))(dl.direction) \
-            if rw_kinds & {0, 1} else None
+            L = L + jnp.sum(pl.intensity * jax.vmap(arriving)(conn, n_pl), axis=0)
+    if dl.direction.shape[0] and rw_kinds & {0, 1}:
+        n_far, _ = _media.current(table, jnp.zeros_like(inside))  # directional lights: the outside medium
+        conn = jax.vmap(lambda w: connect(_connect.sphere_direction, _connect.plane_direction, w,
+                                          eta=med.ior[i] / n_far))(dl.direction)
         if conn is not None:
-            L = L + jnp.sum(dl.irradiance * jax.vmap(arriving)(conn), axis=0)
+            L = L + jnp.sum(dl.irradiance * jax.vmap(lambda c: arriving(c, n_far))(conn), axis=0)
     if K == 0:
         return L, jnp.asarray(False)
 
