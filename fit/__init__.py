@@ -16,3 +16,5 @@ from ._solve import SOLVERS as SOLVERS, Stage as Stage, fit_materials as fit_mat
 from ._targets import check_mask as check_mask, check_target as check_target, read_mask as read_mask, read_target as read_target
 from ._toml import fitted_toml as fitted_toml, material_table as material_table, write_fitted_toml as write_fitted_toml
 from ._report import loss_curve as loss_curve, side_by_side as side_by_side, write_report as write_report
+from ._nuisance import Nuisances as Nuisances, make_nuisances as make_nuisances
+from ._coverage import object_coverage as object_coverage

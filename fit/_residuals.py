@@ -7,7 +7,9 @@ a pure ``residuals(params, args)`` where `params` holds the unconstrained unknow
 flattened and concatenated over the targets t. Dividing by the target's mean makes the
 residuals relative (dimensionless, independent of the light level), which is what the
 solvers' `rtol`/`atol` see; it does not change the minimiser or the standard errors.
-`e_t` = exp(log_exposure[t]) when exposures are fitted, else 1.
+`e_t` = exp(log_exposure[t]) when exposures are fitted, else 1; with the nuisances of a
+photograph (`fit._nuisance`) the render also carries per-light scales and is multiplied
+by per-channel white-balance gains.
 
 The key of every render is fixed (common random numbers), so `residuals` is a
 deterministic function of `params`. Its derivatives are those of `render.render`:
@@ -25,6 +27,7 @@ from jaxtyping import Array, Float
 import render
 from render import Scene
 
+from ._nuisance import Nuisances
 from ._params import apply_params
 
 
@@ -45,15 +48,22 @@ class FitArgs(eqx.Module):
     scene_of: tuple[int, ...] = eqx.field(static=True)
     materials: tuple[str, ...] = eqx.field(static=True)
     fit_exposure: bool = eqx.field(static=True, default=False)
+    # exposure, white balance and light scales of a photograph (`fit._nuisance`); when
+    # given it carries the exposure too, and `fit_exposure` is not consulted
+    nuisances: Nuisances | None = eqx.field(static=True, default=None)
 
 
 def model_images(params, args: FitArgs) -> tuple[Array, ...]:
     """The model image of every target: exposure x render of its scene with `params`."""
-    renders = [render.render(apply_params(s, params, args.materials), k) for s, k in zip(args.scenes, args.keys)]
+    nz = args.nuisances
+    scenes = args.scenes if nz is None else tuple(nz.apply_to_scene(s, params) for s in args.scenes)
+    renders = [render.render(apply_params(s, params, args.materials), k) for s, k in zip(scenes, args.keys)]
     out = []
     for t, i in enumerate(args.scene_of):
         img = renders[i]
-        if args.fit_exposure:
+        if nz is not None:
+            img = nz.apply_to_image(img, params, t)
+        elif args.fit_exposure:
             img = img * jnp.exp(params["log_exposure"][t])
         out.append(img)
     return tuple(out)

@@ -113,6 +113,15 @@ class FitResult:
     budget: Any = None  # fit._uncertainty.ErrorBudget of the standard errors (None: not computed)
     steps: tuple = ()  # fit.StepInfo of every least-squares step, all solves in order
     undetermined: float = 0.3  # threshold of `undetermined_directions` (relative standard error)
+    # the nuisances of a photograph (`fit._nuisance`): white-balance gains R, G, B and
+    # their errors (a held gain: 1 +- 0), a scale per light (labels in `lights`; held: 1 +- 0),
+    # and the summary's lines for them (values and the parameterisation in words)
+    white_balance: np.ndarray | None = None
+    white_balance_err: np.ndarray | None = None
+    light_scale: np.ndarray | None = None
+    light_scale_err: np.ndarray | None = None
+    lights: tuple[str, ...] = ()
+    nuisance_lines: tuple[str, ...] = ()
 
     def undetermined_directions(self) -> list[tuple[float, str]]:
         """(relative standard error, description) of every eigen-direction of the
@@ -148,6 +157,7 @@ class FitResult:
         if self.exposure is not None:
             cells = "  ".join(f"{v:.5g} +- {e:.2g}" for v, e in zip(self.exposure, self.exposure_err))
             lines.append(f"exposure per target: {cells}")
+        lines += list(self.nuisance_lines)
         und = self.undetermined_directions()
         if self.success:
             verdict = "converged" if not und else f"converged, but {len(und)} direction(s) undetermined (see below)"
@@ -172,6 +182,9 @@ class FitResult:
             "materials": {k: m.as_dict() for k, m in self.materials.items()},
             "exposure": None if self.exposure is None else self.exposure.tolist(),
             "exposure_err": None if self.exposure_err is None else self.exposure_err.tolist(),
+            **{k: (None if getattr(self, k) is None else getattr(self, k).tolist())
+               for k in ("white_balance", "white_balance_err", "light_scale", "light_scale_err")},
+            "lights": list(self.lights),
             "success": self.success,
             "result": self.result,
             "num_steps": self.num_steps,

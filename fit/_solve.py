@@ -38,6 +38,8 @@ from render._metrics import block_average
 from ._errors import FitError
 from ._params import apply_params, check_materials, initial_params, param_names
 from ._lm import StepInfo, residuals_and_jacobian, solve as lm_solve
+from ._coverage import object_coverage
+from ._nuisance import make_nuisances
 from ._residuals import LOSSES, FitArgs, model_images, scalar_loss
 from ._uncertainty import estimate as estimate_uncertainty
 from ._determination import UNDETERMINED
@@ -205,7 +207,7 @@ def _freeze_sampling(scenes, params, names):
     return [done.setdefault(id(s), apply_params(s, params, names).with_frozen_sampling()) for s in scenes]
 
 
-def _make_args(scenes, keys, targets, masks, materials, fit_exposure) -> FitArgs:
+def _make_args(scenes, keys, targets, masks, materials, fit_exposure, nuisances=None) -> FitArgs:
     uniq, ukeys, scene_of = [], [], []
     for s, k in zip(scenes, keys):
         for j, (u, uk) in enumerate(zip(uniq, ukeys)):
@@ -222,7 +224,8 @@ def _make_args(scenes, keys, targets, masks, materials, fit_exposure) -> FitArgs
         mean = float(np.mean(t[m]))
         tgts.append(jnp.asarray(t, dt))
         wts.append(jnp.asarray(m[..., None] / mean, dt))
-    return FitArgs(tuple(uniq), tuple(ukeys), tuple(tgts), tuple(wts), tuple(scene_of), tuple(materials), fit_exposure)
+    return FitArgs(tuple(uniq), tuple(ukeys), tuple(tgts), tuple(wts), tuple(scene_of), tuple(materials), fit_exposure,
+                   nuisances)
 
 
 # --- the fit ---------------------------------------------------------------------------------
@@ -252,6 +255,9 @@ def fit_materials(
     jacobian_keys: int = 4,
     target_noise: float | None = None,
     undetermined: float = UNDETERMINED,
+    fit_white_balance: bool = False,
+    fit_light_scale: bool = False,
+    mask_object: bool | float = False,
 ) -> FitResult:
     """Fit sigma_a and sigma_s (RGB, 1/mm) of translucent `materials` so that renders of
     `scene` match `targets`.
@@ -303,6 +309,15 @@ def fit_materials(
     - `undetermined`: a direction of the log-parameters whose standard error exceeds
       this (0.3 = 30%) is reported as undetermined, and the fit is not called
       converged without saying so (`FitResult.determination`).
+    - `fit_white_balance`: also fit a white-balance gain per RGB channel (one set for
+      every target); `fit_light_scale`: a radiance scale per light of the scene (shared
+      by the targets). With `fit_exposure` these are parameterised without exact
+      degeneracy (green gain and the first light held at 1, see `fit._nuisance`), and a
+      combination that cannot be determined (one light's scale with the exposure or the
+      white balance) is refused.
+    - `mask_object`: True: use only pixels wholly covered by shapes of the fitted
+      materials (`fit.object_coverage`); a number in (0, 1]: pixels covered at least
+      that much. Combined with `mask` (both must select a pixel).
 
     **Returns:** a `FitResult`. Standard errors (log-parameters, propagated to 1/mm by
     the delta method: err(sigma) = sigma err(log sigma)) are those of the last stage;
@@ -345,8 +360,26 @@ def fit_materials(
     names = check_materials(scenes[0], materials)
     for s in scenes[1:]:
         check_materials(s, names)
+    nz = make_nuisances(scenes, len(target_list), exposure=fit_exposure, white_balance=fit_white_balance,
+                        light_scale=fit_light_scale)
+    if not (nz.white_balance or nz.light_scale):
+        nz = None  # the exposure alone: as before
+    if isinstance(mask_object, bool) or mask_object is None:
+        cover_min = 1.0 if mask_object else None
+    elif isinstance(mask_object, (int, float)) and 0 < mask_object <= 1:
+        cover_min = float(mask_object)
+    else:
+        raise FitError(f"mask_object must be True, False or a coverage fraction in (0, 1], got {mask_object!r}")
     tgts = _load_targets(scenes, target_list)
     masks = _load_masks(scenes, mask, len(tgts))
+    if cover_min is not None:
+        covers: dict[int, np.ndarray] = {}
+        for i, s in enumerate(scenes):
+            cov = covers.setdefault(id(s), object_coverage(s, names))
+            masks[i] = masks[i] & (cov >= cover_min - 1e-9)
+            if not masks[i].any():
+                raise FitError(f"mask_object: no pixel of target {i} is covered {cover_min:g} by "
+                               f"{', '.join(names)}" + (" inside the mask" if mask is not None else ""))
     tnames = [str(t) if isinstance(t, (str, os.PathLike)) else f"target {i}" for i, t in enumerate(target_list)]
     for t, m, n in zip(tgts, masks, tnames):
         if not t[m].max() > 0:
@@ -357,7 +390,9 @@ def fit_materials(
     if not stages:
         raise FitError("schedule: give at least one stage")
 
-    y = initial_params(scenes[0], names, len(tgts), fit_exposure, init)
+    y = initial_params(scenes[0], names, len(tgts), fit_exposure and nz is None, init)
+    if nz is not None:
+        y = {**y, **nz.initial(jnp.result_type(float))}
     sol_obj = make_solver(solver, rtol, atol)
     losses, stage_of, trials, infos = [], [], [], []
     all_steps: list[StepInfo] = []
@@ -370,7 +405,7 @@ def fit_materials(
         i_run += 1
         s_scenes, s_tgts, s_masks = _stage_inputs(scenes, tgts, masks, stage, tnames)
         s_scenes = _freeze_sampling(s_scenes, y, names)
-        args = _make_args(s_scenes, keys, s_tgts, s_masks, names, fit_exposure)
+        args = _make_args(s_scenes, keys, s_tgts, s_masks, names, fit_exposure, nz)
         used_s = np.concatenate([np.repeat(m.ravel(), 3) for m in s_masks])
 
         def n_informative(r, J, used_s=used_s):
@@ -452,7 +487,7 @@ def fit_materials(
     cov, budget = estimate_uncertainty(y, args, res, jac, informative, s_masks, keys=jacobian_keys,
                                        target_noise=target_noise)
     se = np.sqrt(np.maximum(np.diag(cov), 0))
-    pnames = param_names(names, len(tgts) if fit_exposure else 0)
+    pnames = nz.param_names(names) if nz is not None else param_names(names, len(tgts) if fit_exposure else 0)
     idx = {n: i for i, n in enumerate(pnames)}
 
     mats = {}
@@ -470,6 +505,14 @@ def fit_materials(
     if fit_exposure:
         exposure = np.exp(np.asarray(y["log_exposure"], np.float64))
         exposure_err = exposure * np.array([se[idx[f"log_exposure[{t}]"]] for t in range(len(tgts))])
+    photo = {}
+    if nz is not None:
+        vals = nz.values(y, se, names)
+        photo = dict(white_balance=vals.get("white_balance", (None, None))[0],
+                     white_balance_err=vals.get("white_balance", (None, None))[1],
+                     light_scale=vals.get("light_scale", (None, None))[0],
+                     light_scale_err=vals.get("light_scale", (None, None))[1],
+                     lights=nz.lights, nuisance_lines=tuple(nz.lines(vals)))
     images = tuple(np.asarray(i, np.float32) for i in imgs)
     rel = np.array([np.sqrt(np.mean(((im - t) ** 2)[m])) / np.mean(t[m]) for im, t, m in zip(images, s_tgts, s_masks)])
     fitted_scene = apply_params(scenes[0], y, names)
@@ -480,5 +523,5 @@ def fit_materials(
         covariance=cov, param_names=tuple(pnames), images=images, targets=tuple(np.asarray(t, np.float32) for t in s_tgts),
         masks=tuple(s_masks), rel_rmse=rel, time_s=time.perf_counter() - t_start, step_time_s=step_time,
         solver=solver, loss=loss, scene=fitted_scene, budget=budget, steps=tuple(all_steps),
-        undetermined=float(undetermined),
+        undetermined=float(undetermined), **photo,
     )
