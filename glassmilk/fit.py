@@ -30,7 +30,15 @@ def register(sub) -> None:
     p.add_argument("--loss", choices=("l2", "huber", "cauchy"), default=None,
                    help="loss for --solver bfgs (default l2; huber and cauchy need bfgs)")
     p.add_argument("--loss-scale", type=float, default=0.1, help="scale of the robust loss, relative units (default 0.1)")
-    p.add_argument("--exposure", action="store_true", help="also fit one exposure scale per target")
+    p.add_argument("--exposure", "--fit-exposure", dest="exposure", action="store_true",
+                   help="also fit one exposure scale per target")
+    p.add_argument("--fit-white-balance", action="store_true",
+                   help="also fit a white-balance gain per RGB channel (green held at 1 with --fit-exposure)")
+    p.add_argument("--fit-light-scale", action="store_true",
+                   help="also fit a radiance scale per light of the scene (the first light held at 1 with "
+                        "--fit-exposure or --fit-white-balance; refused for a scene with one light then)")
+    p.add_argument("--mask-object", action="store_true",
+                   help="use only pixels wholly covered by the fitted materials' shapes (with --mask: both)")
     p.add_argument("--init", metavar="PRESET", help="start every fitted material from this preset (default: the scene's values)")
     p.add_argument("--schedule", metavar="K[:SPP[:SSS[:STEPS]]],...",
                    help="coarse-to-fine stages, e.g. 4:32,1 (1/4 resolution at 32 spp, then full resolution)")
@@ -65,7 +73,8 @@ def cmd_fit(args) -> int:
     loss = args.loss or "l2"
     if loss != "l2" and args.solver != "bfgs":
         raise UsageError(f"--loss {loss} needs --solver bfgs")
-    common.check_scene(args)
+    checked = common.check_scene(args)
+    _check_photo_inputs(args, checked.width, checked.height)
     plots = bool(args.report) and common.have_matplotlib()
     common.setup_jax(args)
     from fit import Stage, fit_materials, write_fitted_toml, write_report
@@ -88,7 +97,9 @@ def cmd_fit(args) -> int:
     res = fit_materials(scene, args.target, args.material, mask=args.mask, fit_exposure=args.exposure,
                         solver=args.solver, loss=loss, loss_scale=args.loss_scale, init=args.init,
                         schedule=schedule, max_steps=args.max_steps, rtol=args.rtol, atol=args.atol,
-                        on_step=on_step, progress=progress, resample=args.resample)
+                        on_step=on_step, progress=progress, resample=args.resample,
+                        fit_white_balance=args.fit_white_balance, fit_light_scale=args.fit_light_scale,
+                        mask_object=args.mask_object)
     elapsed = time.perf_counter() - t0
     print(res.summary())
     write_fitted_toml(args.output, res, source=args.scene)
@@ -96,6 +107,8 @@ def cmd_fit(args) -> int:
     if args.report:
         inputs = dict(scene=args.scene, targets=args.target, materials=args.material, mask=args.mask,
                       solver=args.solver, loss=loss, exposure=args.exposure, init=args.init, schedule=args.schedule,
+                      white_balance=args.fit_white_balance, light_scale=args.fit_light_scale,
+                      mask_object=args.mask_object,
                       resample=args.resample,
                       spp=scene.settings.spp, sss_samples=scene.settings.sss_samples, seed=scene.settings.seed)
         for p in write_report(args.report, res, inputs=inputs, plots=plots):
@@ -107,3 +120,59 @@ def cmd_fit(args) -> int:
         raise UsageError(f"--report {args.report}: the plots (side_by_side.png, loss.png) need matplotlib, which "
                          f"is not installed (pip install matplotlib); the fit and the text report were written")
     return 0
+
+
+def _image_size(path: str, flag: str) -> tuple[int, int]:
+    """(width, height) of an image file, read from its header (no JAX)."""
+    import OpenImageIO as oiio
+
+    if not os.path.isfile(path):
+        raise UsageError(f"{flag} {path}: file not found")
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        msg = oiio.geterror().strip() or "unknown format"
+        raise UsageError(f"{flag} {path}: not an image OpenImageIO can read ({msg}); expected EXR, HDR, PNG or JPEG")
+    try:
+        spec = inp.spec()
+        return int(spec.width), int(spec.height)
+    finally:
+        inp.close()
+
+
+def _check_photo_inputs(args, width: int, height: int) -> None:
+    """Targets and mask of the camera's size, a mask that selects something, and light
+    scales that can be determined: checked in plain Python before JAX starts."""
+    for path in args.target:
+        w, h = _image_size(path, "--target")
+        if (w, h) != (width, height):
+            raise UsageError(f"--target {path}: the image is {w}x{h} pixels but the scene camera renders "
+                             f"{width}x{height} (width x height); resize the image or give --resolution {w}x{h}")
+    if args.mask:
+        w, h = _image_size(args.mask, "--mask")
+        if (w, h) != (width, height):
+            raise UsageError(f"--mask {args.mask}: the mask is {w}x{h} pixels but the scene camera renders "
+                             f"{width}x{height} (width x height); expected a mask of the targets' size")
+        import numpy as np
+
+        import render
+
+        m = render.read_image(args.mask)
+        if not np.all(np.isfinite(m)):
+            raise UsageError(f"--mask {args.mask}: the mask has NaN or infinite values; expected 0 (ignore) or "
+                             f"non-zero (use) per pixel")
+        if not np.any(m != 0):
+            raise UsageError(f"--mask {args.mask}: the mask selects no pixel (every pixel is zero); expected "
+                             f"non-zero where the object is")
+    if args.fit_light_scale:
+        import tomllib
+
+        with open(args.scene, "rb") as f:
+            lights = tomllib.load(f).get("lights", [])
+        n = len(lights) if isinstance(lights, list) else 0
+        if n == 0:
+            raise UsageError(f"--fit-light-scale: {args.scene} has no light to scale")
+        if n == 1 and (args.exposure or args.fit_white_balance):
+            other = "--fit-exposure" if args.exposure else "--fit-white-balance"
+            raise UsageError(f"--fit-light-scale with {other}: {args.scene} has one light, whose scale is exactly "
+                             f"the {'exposure' if args.exposure else 'white-balance gains'}; give one of the two "
+                             f"flags, or a scene with two or more lights")
