@@ -1,4 +1,4 @@
-"""examples/fit_marble.py, fit_milk.py and gradient_image.py run with --quick and write their
+"""examples/fit_marble.py, fit_milk.py, fit_photo.py and gradient_image.py run with --quick and write their
 files (finite images; the fitted TOML loads back)."""
 
 from __future__ import annotations
@@ -64,3 +64,18 @@ def test_fit_milk_quick(tmp_path, capsys):
     assert _read_toml(out["toml"])["materials"]["milk"]["type"] == "translucent"
     res = out["result"]
     assert res.num_steps <= 3 and res.loss_history[-1] < res.loss_history[0]
+
+
+def test_fit_photo_quick(tmp_path, capsys):
+    """The photograph example: a JPEG target, a mask PNG, the fit's scene file, and the
+    recovered nuisances printed; the target decodes to the camera's size."""
+    out = _load("fit_photo").main(["--quick", "--out", str(tmp_path)])
+    text = capsys.readouterr().out
+    assert "fit_photo: done in" in text and "white-balance gain R G B" in text and "lamp 1:sphere" in text
+    assert "standard errors of the truth" in text
+    for key in ("png", "loss", "exr", "toml", "target", "mask", "scene"):
+        assert os.path.getsize(out[key]) > 0
+    assert read_image(out["target"]).shape == (12, 12, 3) and out["target"].endswith(".jpg")
+    res = out["result"]
+    assert res.num_steps <= 3 and res.loss_history[-1] < res.loss_history[0]
+    assert res.white_balance[1] == 1 and res.exposure is not None and 0 < res.masks[0].sum() < 144

@@ -175,6 +175,7 @@ def test_light_scale_is_linear_and_one_light_is_the_exposure(photo):
     (the lamp alone x b plus the environment alone x a equals the render with both
     scaled), so scaling the only light is exactly an exposure. Same key, float32."""
     scene, nz, _ = photo
+    scene = scene.with_frozen_sampling()  # the structure the target was rendered with: nothing recompiles
     p = {"log_light_scale": jnp.log(jnp.asarray([2.0]))}  # the lamp x 2, the environment held
     full = make_nuisances([scene], 1, light_scale=True)  # every light fitted: (sphere, environment)
     both = np.asarray(render.render(full.apply_to_scene(scene, {"log_light_scale": jnp.log(jnp.asarray([2.0, 0.5]))})))
