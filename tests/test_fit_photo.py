@@ -303,3 +303,61 @@ def test_cli_photo_inputs_are_checked_before_jax(case, milk12, tmp_path):
     assert out.returncode == 2 and len(lines) == 1, out.stderr[-3000:]
     assert lines[0].startswith("glassmilk fit: error: ") and all(n in lines[0] for n in needles), lines
     assert "jax" not in _imported(out.stderr)
+
+
+def test_cli_fits_the_nuisances_of_a_photograph(photo, milk12, tmp_path, capsys):
+    """`glassmilk fit --fit-exposure --fit-white-balance --fit-light-scale --mask-object`
+    end to end on the noise-free target as a JPEG-free EXR (the configuration above, so
+    nothing new compiles): exit 0, the coefficients to 1e-4 in fitted.toml, the nuisances
+    and the parameterisation printed and in summary.json."""
+    import json
+
+    from glassmilk.__main__ import main as cli_main
+
+    _, _, target = photo
+    path = str(tmp_path / "photo.exr")
+    render.write_image(path, target)
+    out, rep = str(tmp_path / "fitted.toml"), str(tmp_path / "report")
+    rc = cli_main(["fit", milk12, "--target", path, "--material", "milk", "-o", out, "-q", "--resample", "0",
+                   "--fit-exposure", "--fit-white-balance", "--fit-light-scale", "--mask-object", "--report", rep])
+    text = capsys.readouterr().out
+    assert rc == 0
+    assert "white-balance gain R G B:" in text and "light scale: 0:environment 1 (held)" in text
+    assert "parameterisation: white balance: the green gain is held at 1" in text
+    with open(out, "rb") as f:
+        fitted = tomllib.load(f)["materials"]["milk"]
+    np.testing.assert_allclose(fitted["sigma_a"], SKIM.sigma_a, rtol=1e-4)
+    np.testing.assert_allclose(fitted["sigma_s"], SKIM.sigma_s, rtol=1e-4)
+    with open(os.path.join(rep, "summary.json")) as f:
+        summary = json.load(f)
+    np.testing.assert_allclose(summary["white_balance"], GAINS, rtol=1e-4)
+    np.testing.assert_allclose(summary["light_scale"], [LAMP, 1.0], rtol=1e-4)
+    np.testing.assert_allclose(summary["exposure"], [EXPOSURE], rtol=1e-4)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("which", ["white_balance", "light_scale", "exposure_light_scale"])
+def test_each_nuisance_alone_is_recovered(milk12, which):
+    """Each parameterisation on its own, noise-free: white balance alone (all three gains
+    carry the level), light scales alone (both lights), the exposure with the lamp's
+    scale: nuisances and coefficients to 1e-4."""
+    scene = render.load_scene(milk12, dtype=F32)
+    kw = {"white_balance": dict(fit_white_balance=True), "light_scale": dict(fit_light_scale=True),
+          "exposure_light_scale": dict(fit_exposure=True, fit_light_scale=True)}[which]
+    nz = make_nuisances([scene], 1, exposure=kw.get("fit_exposure", False),
+                        white_balance=kw.get("fit_white_balance", False), light_scale=kw.get("fit_light_scale", False))
+    # the truth in this parameterisation: the level on what carries it
+    gains = (1.2 * EXPOSURE, 1.0 * EXPOSURE, 0.8 * EXPOSURE) if which == "white_balance" else GAINS
+    p = _params(nz, gains=gains)
+    if which == "light_scale":
+        p["log_light_scale"] = jnp.log(jnp.asarray([LAMP * EXPOSURE, EXPOSURE]))
+    target = _photo_target(scene, nz, p)
+    res = fit.fit_materials(scene, target, "milk", **kw, **FAST)
+    _assert_skim(res)
+    if which == "white_balance":
+        np.testing.assert_allclose(res.white_balance, gains, rtol=1e-4)
+    elif which == "light_scale":
+        np.testing.assert_allclose(res.light_scale, [LAMP * EXPOSURE, EXPOSURE], rtol=1e-4)
+    else:
+        np.testing.assert_allclose(res.exposure, [EXPOSURE], rtol=1e-4)
+        np.testing.assert_allclose(res.light_scale, [LAMP, 1.0], rtol=1e-4)
