@@ -62,6 +62,8 @@ def fitted_toml(result: FitResult, *, source: str | None = None) -> str:
         head.append(f"# scene: {source}")
     if result.exposure is not None:
         head.append(f"# fitted exposure per target: [{', '.join(f'{e:.6g}' for e in result.exposure)}]")
+    for line in getattr(result, "nuisance_lines", ()):
+        head.append(f"# {line}")
     return "\n".join(head) + "\n\n" + "\n".join(material_table(m) for m in result.materials.values())
 
 
