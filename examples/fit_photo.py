@@ -1,17 +1,22 @@
-"""Fit skim milk to a photograph-like image: unknown exposure, a colour cast, a lamp
-brighter than the scene file says, a coloured backdrop to mask, sRGB 8-bit JPEG.
+"""Fit skim milk to a photograph-like image: unknown exposure, a colour cast, a coloured
+backdrop to mask, sRGB 8-bit JPEG (and, with --lamp, a lamp brighter than the file says).
 
 The scene is the milk sphere of examples/scenes/milk_sphere.toml (a sky and one round
 lamp) in front of a diffuse backdrop. The "photograph" is rendered with skim milk at 4x
 the fit's samples per pixel and another seed (noise independent of the fit's), with a
 checkered blue and orange backdrop the fit's scene does not know (its backdrop is plain
-grey), the lamp 1.4x as bright, a warm white balance (gains R, G, B = 1.25, 1, 0.75), an
-exposure that puts the brightest pixel at 0.9, then sRGB-encoded, quantised to 8 bits
-and JPEG-compressed (quality 90, OpenImageIO). The fit reads that JPEG (decoded from
-sRGB by colour-science), masks the backdrop (a mask PNG, the object's coverage eroded by
-one pixel, and the coverage of the milk in the fit's own scene), and fits sigma_a,
-sigma_s per channel from whole milk with the exposure, the R and B gains (green held:
-the exposure carries the level) and the lamp's scale relative to the sky free.
+grey), a warm white balance (gains R, G, B = 1.25, 1, 0.75), an exposure that puts the
+brightest pixel at 0.9, then sRGB-encoded, quantised to 8 bits and JPEG-compressed
+(quality 90, OpenImageIO). The fit reads that JPEG (decoded from sRGB by
+colour-science), masks the backdrop (a mask PNG, the object's coverage eroded by one
+pixel, and the coverage of the milk in the fit's own scene), and fits sigma_a, sigma_s
+per channel from whole milk with the exposure and the R and B gains free (green held:
+the exposure carries the level).
+
+With --lamp [SCALE] the photograph's lamp is SCALE (1.4) x as bright and its scale
+relative to the sky is fitted too. In this scene that is nearly degenerate with the
+milk's translucency (light bled into the shadow side looks like more sky), and at the
+full setting the fit wanders along it (docs/fitting.md, "Targets that are photographs").
 
 Prints recovered against true coefficients and nuisances with standard errors; writes
 fit_photo_target.jpg, fit_photo_mask.png, fit_photo_scene.toml (the fit's scene),
@@ -20,10 +25,11 @@ fit_photo.toml into --out. The same fit from the command line:
 
     glassmilk fit OUT/fit_photo_scene.toml --target OUT/fit_photo_target.jpg --material milk \\
         --mask OUT/fit_photo_mask.png --mask-object --fit-exposure --fit-white-balance \\
-        --fit-light-scale --init wholemilk -o fitted.toml
+        --init wholemilk -o fitted.toml    # (with --lamp: and --fit-light-scale)
 
     python examples/fit_photo.py            # 32x32 px, fit 16 spp x 32 BSSRDF samples, target 64 spp
     python examples/fit_photo.py --quick    # 12x12 px, 2 spp, 4 samples, 3 steps
+    python examples/fit_photo.py --lamp     # the lamp 1.4x as bright, its scale fitted too
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ from _example_common import SCENES, fit_settings, parser, report_fit, script_mai
 
 MATERIAL = "milk"
 GAINS = np.array([1.25, 1.0, 0.75])  # the camera's white balance (a warm cast)
-LAMP = 1.4  # the lamp's radiance relative to the scene file's (the sky's is the file's)
+LAMP = 1.4  # with --lamp: the lamp's radiance relative to the scene file's (the sky's is the file's)
 JPEG_QUALITY = 90
 BACKDROP = dict(albedo=[0.15, 0.3, 0.7], checker_albedo=[0.8, 0.45, 0.1])  # the photograph's, unknown to the fit
 
@@ -80,6 +86,9 @@ def erode(mask: np.ndarray) -> np.ndarray:
 def main(argv=None):
     p = parser(__doc__)
     p.add_argument("--max-steps", type=int, help="solver steps per solve (default 60, 3 with --quick)")
+    p.add_argument("--lamp", type=float, nargs="?", const=LAMP, default=None, metavar="SCALE",
+                   help=f"the photograph's lamp SCALE x as bright as the file says (default {LAMP} when given "
+                        f"without a value) and its scale fitted too (see the docstring: poorly determined here)")
     args = p.parse_args(argv)
 
     import jax.numpy as jnp
@@ -102,7 +111,8 @@ def main(argv=None):
     sa_true, ss_true = np.asarray(skim.sigma_a, np.float64), np.asarray(skim.sigma_s, np.float64)
     truth = scene.with_material(MATERIAL, sigma_a=sa_true, sigma_s=ss_true).with_material("backdrop", **BACKDROP)
     nz = fit.make_nuisances([scene], 1, light_scale=True)  # every light: to brighten the lamp alone
-    scales = np.array([LAMP if lab.endswith("sphere") else 1.0 for lab in nz.lights])
+    lamp_true = 1.0 if args.lamp is None else float(args.lamp)
+    scales = np.array([lamp_true if lab.endswith("sphere") else 1.0 for lab in nz.lights])
     truth = nz.apply_to_scene(truth, {"log_light_scale": jnp.log(jnp.asarray(scales))})
     st = scene.settings
     radiance = np.asarray(render.render(truth.with_settings(spp=4 * st.spp, seed=st.seed + 1))) * GAINS
@@ -115,17 +125,19 @@ def main(argv=None):
 
     steps = args.max_steps or (3 if args.quick else 60)
     print(f"fit_photo: {size}x{size} px, spp {st.spp}, sss_samples {st.sss_samples}; target: skim milk at "
-          f"{4 * st.spp} spp, exposure {exposure:.4g}, gains {GAINS.tolist()}, lamp x{LAMP}, JPEG quality "
+          f"{4 * st.spp} spp, exposure {exposure:.4g}, gains {GAINS.tolist()}, lamp x{lamp_true:g}, JPEG quality "
           f"{JPEG_QUALITY}; start: whole milk, every nuisance 1", flush=True)
     res = fit.fit_materials(scene, target_path, MATERIAL, mask=mask_path, mask_object=True, init="wholemilk",
-                            fit_exposure=True, fit_white_balance=True, fit_light_scale=True, max_steps=steps,
+                            fit_exposure=True, fit_white_balance=True, fit_light_scale=args.lamp is not None,
+                            max_steps=steps,
                             resample=0 if args.quick else 2, jacobian_keys=0 if args.quick else 4)
     out = report_fit("fit_photo", res, MATERIAL, sa_true, ss_true, args, scene_path, t0)
-    lamp = [k for k, lab in enumerate(res.lights) if lab.endswith("sphere")][0]
     rows = [("exposure", exposure, res.exposure[0], res.exposure_err[0]),
             ("gain R", GAINS[0], res.white_balance[0], res.white_balance_err[0]),
-            ("gain B", GAINS[2], res.white_balance[2], res.white_balance_err[2]),
-            (f"lamp {res.lights[lamp]}", LAMP, res.light_scale[lamp], res.light_scale_err[lamp])]
+            ("gain B", GAINS[2], res.white_balance[2], res.white_balance_err[2])]
+    if res.light_scale is not None:
+        lamp = [k for k, lab in enumerate(res.lights) if lab.endswith("sphere")][0]
+        rows.append((f"lamp {res.lights[lamp]}", lamp_true, res.light_scale[lamp], res.light_scale_err[lamp]))
     print(f"{'nuisance':18}{'true':>12}{'fitted':>12}{'+-':>10}{'error':>9}{'z':>7}")
     for name, tru, val, err in rows:
         print(f"{name:18}{tru:12.5g}{val:12.5g}{err:10.2g}{100 * (val / tru - 1):8.2f}%{(val - tru) / err:7.2f}")

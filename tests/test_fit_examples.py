@@ -69,7 +69,7 @@ def test_fit_milk_quick(tmp_path, capsys):
 def test_fit_photo_quick(tmp_path, capsys):
     """The photograph example: a JPEG target, a mask PNG, the fit's scene file, and the
     recovered nuisances printed; the target decodes to the camera's size."""
-    out = _load("fit_photo").main(["--quick", "--out", str(tmp_path)])
+    out = _load("fit_photo").main(["--quick", "--lamp", "--out", str(tmp_path)])
     text = capsys.readouterr().out
     assert "fit_photo: done in" in text and "white-balance gain R G B" in text and "lamp 1:sphere" in text
     assert "standard errors of the truth" in text
