@@ -8,15 +8,20 @@ checkered blue and orange backdrop the fit's scene does not know (its backdrop i
 grey), a warm white balance (gains R, G, B = 1.25, 1, 0.75), an exposure that puts the
 brightest pixel at 0.9, then sRGB-encoded, quantised to 8 bits and JPEG-compressed
 (quality 90, OpenImageIO). The fit reads that JPEG (decoded from sRGB by
-colour-science), masks the backdrop (a mask PNG, the object's coverage eroded by one
-pixel, and the coverage of the milk in the fit's own scene), and fits sigma_a, sigma_s
-per channel from whole milk with the exposure and the R and B gains free (green held:
-the exposure carries the level).
+colour-science), masks the backdrop (a mask PNG: the pixels the milk and the floor
+cover wholly in the fit's scene, `fit.object_coverage`, eroded by one pixel), and fits
+sigma_a, sigma_s per channel from whole milk with the exposure and the R and B gains
+free (green held: the exposure carries the level).
+
+The sphere stands on a grey card of known albedo (0.5), in the photograph and in the
+fit's scene, and the card is inside the mask: it calibrates exposure x gain per channel
+(and, with --lamp, the lamp against the sky by the sphere's shadow), as a grey card in
+the frame does for a real measurement. Without it the exposure and the gains absorb the
+milk's absolute albedo: the fit then drifts to sigma_a -> 0 (albedo 1) at a lower
+exposure, with an image as good as the truth's (docs/fitting.md).
 
 With --lamp [SCALE] the photograph's lamp is SCALE (1.4) x as bright and its scale
-relative to the sky is fitted too. In this scene that is nearly degenerate with the
-milk's translucency (light bled into the shadow side looks like more sky), and at the
-full setting the fit wanders along it (docs/fitting.md, "Targets that are photographs").
+relative to the sky is fitted too.
 
 Prints recovered against true coefficients and nuisances with standard errors; writes
 fit_photo_target.jpg, fit_photo_mask.png, fit_photo_scene.toml (the fit's scene),
@@ -24,10 +29,10 @@ fit_photo.png (target | fit | difference), fit_photo_loss.png, fit_photo.exr and
 fit_photo.toml into --out. The same fit from the command line:
 
     glassmilk fit OUT/fit_photo_scene.toml --target OUT/fit_photo_target.jpg --material milk \\
-        --mask OUT/fit_photo_mask.png --mask-object --fit-exposure --fit-white-balance \\
+        --mask OUT/fit_photo_mask.png --fit-exposure --fit-white-balance \\
         --init wholemilk -o fitted.toml    # (with --lamp: and --fit-light-scale)
 
-    python examples/fit_photo.py            # 32x32 px, fit 16 spp x 32 BSSRDF samples, target 64 spp
+    python examples/fit_photo.py            # 32x32 px, fit 16 spp x 32 BSSRDF samples x 4 light samples, target 64 spp
     python examples/fit_photo.py --quick    # 12x12 px, 2 spp, 4 samples, 3 steps
     python examples/fit_photo.py --lamp     # the lamp 1.4x as bright, its scale fitted too
 """
@@ -49,7 +54,8 @@ BACKDROP = dict(albedo=[0.15, 0.3, 0.7], checker_albedo=[0.8, 0.45, 0.1])  # the
 
 
 def scene_text(width: int, height: int, settings: dict) -> str:
-    """milk_sphere.toml at width x height with the fit's settings and a grey backdrop."""
+    """milk_sphere.toml at width x height with the fit's settings, a grey backdrop and a
+    grey card (albedo 0.5) as the floor the sphere stands on."""
     with open(os.path.join(SCENES, "milk_sphere.toml")) as f:
         text = f.read()
     head, _, rest = text.partition("[render]")
@@ -58,7 +64,9 @@ def scene_text(width: int, height: int, settings: dict) -> str:
     render_table = "[render]\n" + "".join(f"{k} = {v}\n" for k, v in settings.items())
     backdrop = ('\n[materials.backdrop]\ntype = "diffuse"\nalbedo = 0.5\n'
                 "checker = { albedo = 0.5, size = 8.0 }\n\n"
-                '[[shapes]]\ntype = "plane"\npoint = [0.0, 0.0, -25.0]\nnormal = [0.0, 0.0, 1.0]\nmaterial = "backdrop"\n')
+                '[materials.card]\ntype = "diffuse"\nalbedo = 0.5\n\n'
+                '[[shapes]]\ntype = "plane"\npoint = [0.0, 0.0, -25.0]\nnormal = [0.0, 0.0, 1.0]\nmaterial = "backdrop"\n\n'
+                '[[shapes]]\ntype = "plane"\npoint = [0.0, -10.001, 0.0]\nnormal = [0.0, 1.0, 0.0]\nmaterial = "card"\n')
     return head + render_table + "\n" + rest + backdrop
 
 
@@ -88,7 +96,7 @@ def main(argv=None):
     p.add_argument("--max-steps", type=int, help="solver steps per solve (default 60, 3 with --quick)")
     p.add_argument("--lamp", type=float, nargs="?", const=LAMP, default=None, metavar="SCALE",
                    help=f"the photograph's lamp SCALE x as bright as the file says (default {LAMP} when given "
-                        f"without a value) and its scale fitted too (see the docstring: poorly determined here)")
+                        f"without a value) and its scale fitted too")
     args = p.parse_args(argv)
 
     import jax.numpy as jnp
@@ -99,6 +107,8 @@ def main(argv=None):
 
     t0 = time.perf_counter()
     settings = fit_settings(args)
+    if not args.quick:
+        settings["light_samples"] = 4  # the card's and the milk's shadow rays: 1 left 27% render noise per residual
     size = 12 if args.quick else 32
     os.makedirs(args.out, exist_ok=True)
     scene_path = os.path.join(args.out, "fit_photo_scene.toml")
@@ -119,7 +129,7 @@ def main(argv=None):
     exposure = 0.9 / float(radiance.max())
     target_path = os.path.join(args.out, "fit_photo_target.jpg")
     write_jpeg(target_path, exposure * radiance, JPEG_QUALITY)
-    cover = fit.object_coverage(scene, MATERIAL)
+    cover = fit.object_coverage(scene, [MATERIAL, "card"])
     mask_path = os.path.join(args.out, "fit_photo_mask.png")
     render.write_image(mask_path, np.repeat(erode(cover >= 1)[..., None], 3, axis=2).astype(np.float32))
 
@@ -127,7 +137,7 @@ def main(argv=None):
     print(f"fit_photo: {size}x{size} px, spp {st.spp}, sss_samples {st.sss_samples}; target: skim milk at "
           f"{4 * st.spp} spp, exposure {exposure:.4g}, gains {GAINS.tolist()}, lamp x{lamp_true:g}, JPEG quality "
           f"{JPEG_QUALITY}; start: whole milk, every nuisance 1", flush=True)
-    res = fit.fit_materials(scene, target_path, MATERIAL, mask=mask_path, mask_object=True, init="wholemilk",
+    res = fit.fit_materials(scene, target_path, MATERIAL, mask=mask_path, init="wholemilk",
                             fit_exposure=True, fit_white_balance=True, fit_light_scale=args.lamp is not None,
                             max_steps=steps,
                             resample=0 if args.quick else 2, jacobian_keys=0 if args.quick else 4)
