@@ -32,7 +32,7 @@ fit_photo.toml into --out. The same fit from the command line:
         --mask OUT/fit_photo_mask.png --fit-exposure --fit-white-balance \\
         --init wholemilk -o fitted.toml    # (with --lamp: and --fit-light-scale)
 
-    python examples/fit_photo.py            # 32x32 px, fit 16 spp x 32 BSSRDF samples x 4 light samples, target 64 spp
+    python examples/fit_photo.py            # 32x32 px, fit 16 spp x 32 BSSRDF samples, target 64 spp
     python examples/fit_photo.py --quick    # 12x12 px, 2 spp, 4 samples, 3 steps
     python examples/fit_photo.py --lamp     # the lamp 1.4x as bright, its scale fitted too
 """
@@ -107,8 +107,6 @@ def main(argv=None):
 
     t0 = time.perf_counter()
     settings = fit_settings(args)
-    if not args.quick:
-        settings["light_samples"] = 4  # the card's and the milk's shadow rays: 1 left 27% render noise per residual
     size = 12 if args.quick else 32
     os.makedirs(args.out, exist_ok=True)
     scene_path = os.path.join(args.out, "fit_photo_scene.toml")
