@@ -17,3 +17,5 @@ from ._targets import check_mask as check_mask, check_target as check_target, re
 from ._toml import fitted_toml as fitted_toml, material_table as material_table, write_fitted_toml as write_fitted_toml
 from ._report import loss_curve as loss_curve, side_by_side as side_by_side, write_report as write_report
 from ._ladder import with_model as with_model
+from ._nuisance import Nuisances as Nuisances, make_nuisances as make_nuisances
+from ._coverage import object_coverage as object_coverage

@@ -74,6 +74,8 @@ def fitted_toml(result: FitResult, *, source: str | None = None) -> str:
                         f", loss {r.loss_history[-1]:.5g}, {r.num_steps} steps, {r.time_s:.1f} s")
     if result.exposure is not None:
         head.append(f"# fitted exposure per target: [{', '.join(f'{e:.6g}' for e in result.exposure)}]")
+    for line in getattr(result, "nuisance_lines", ()):
+        head.append(f"# {line}")
     return "\n".join(head) + "\n\n" + "\n".join(material_table(m) for m in result.materials.values())
 
 
