@@ -363,8 +363,10 @@ def radiance_components(scene: Scene, table, o, d, inside0, seed, pid) -> dict:
     else:
         L, ev, walk = trace_random(scene, table, path, seed, pid)
         parts = shade(scene, table, ev, seed, pid)
-        if walk is not None:  # random-walk counters: scattering events, throughput the cap dropped
-            parts.update(walk_events=walk.events.astype(dt)[:, None], walk_capped=walk.capped)
+        if walk is not None:  # random-walk counters: scattering events, walk iterations (one ray
+            #                   query each), throughput the cap dropped
+            parts.update(walk_events=walk.events.astype(dt)[:, None], walk_iterations=walk.iters.astype(dt)[:, None],
+                         walk_capped=walk.capped)
     parts["specular"] = L
     return parts
 

@@ -531,9 +531,6 @@ def _check_random_walk(name, params, settings, source):
     if settings.branching == "tree":
         _fail(source, "render", 'branching = "tree" is not available with random-walk materials '
               f'(material {name!r}); use branching = "random"')
-    if settings.transport == "path":
-        _fail(source, "render", 'transport = "path" is not available with random-walk materials yet '
-              f'(material {name!r}): use transport = "whitted" (the walk itself is exact transport inside the medium)')
 
 
 def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None, sss_model: str | None = None,

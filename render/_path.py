@@ -70,11 +70,15 @@ RR_DEPTH = 3  # bounces before Russian roulette starts
 class PathState(NamedTuple):
     path: Path
     pdf: jnp.ndarray  # solid-angle pdf of the BSDF sample that started this segment; 0 after
-    #                   the camera or a reflection/refraction (no light sample can follow it)
+    #                   the camera, a reflection/refraction or a random walk (no light sample
+    #                   can follow it)
     prev: jnp.ndarray  # (3,) the diffuse vertex that sample left from
     diffuse: jnp.ndarray  # the path has met a diffuse surface
     Ls: jnp.ndarray  # (3,) "specular" component gathered so far
     Ld: jnp.ndarray  # (3,) "diffuse" component gathered so far
+    drop: jnp.ndarray  # a light or the environment met before the next diffuse vertex adds
+    #                    nothing: next-event estimation at the last walk's vertices counted it
+    walk: object = None  # `_random_walk.WalkStats` in scenes with random-walk media, else None
 
 
 def _exponent(scene: Scene) -> float:
@@ -215,11 +219,15 @@ def _step(scene: Scene, table, ps: PathState, ev: Event, seed, pid, b):
     dt = scene.dtype
     lay = layout(scene.structure)
     S = lay.n_slots
+    walk_diffuse = jnp.zeros((), bool)
+    if ps.walk is not None:
+        ps, ev, ev_walk = _walk(scene, table, ps, ev, seed, pid)
+        walk_diffuse = ev_walk.kind == 1
     st = ps.path
     it = interact(scene, table, st._replace(L=jnp.zeros_like(st.L)))
     slot = it.ev.slot
     # light and environment met this step
-    Le = it.L * _hit_weight(scene, ps, slot)
+    Le = jnp.where(ps.drop, 0.0, it.L * _hit_weight(scene, ps, slot))
     Ls = ps.Ls + jnp.where(ps.diffuse, 0.0, Le)
     Ld = ps.Ld + jnp.where(ps.diffuse, Le, 0.0)
     # the Fresnel choice, as with Whitted transport
@@ -240,9 +248,12 @@ def _step(scene: Scene, table, ps: PathState, ev: Event, seed, pid, b):
     pdf = jnp.where(keep, ps.pdf, 0.0)
     prev = ps.prev
     diffuse = ps.diffuse
+    drop = ps.drop
     if scene.structure.has("diffuse"):
-        on = it.ev_diffuse
-        e = it.ev
+        # a diffuse vertex: met this step, or where the walk before it ended (a diffuse
+        # surface inside a random-walk medium)
+        on = it.ev_diffuse | walk_diffuse
+        e = it.ev if ps.walk is None else _pick(walk_diffuse, ev_walk, it.ev)
         stride = _stride(scene)
         uu = uniform(seed, pid, DIM_PATH + b * stride + jnp.arange(stride), dt)
         K = n_random_lights(scene)
@@ -262,9 +273,32 @@ def _step(scene: Scene, table, ps: PathState, ev: Event, seed, pid, b):
         pdf = jnp.where(on, jnp.maximum(cos, 0) / jnp.pi, pdf)
         prev = jnp.where(on, e.p, prev)
         diffuse = diffuse | on
+        drop = drop & ~on
     new_ev = it.ev_translucent & ~take_r
     ev = _pick(new_ev, it.ev._replace(w=it.ev.w * w_t), ev)
-    return PathState(nxt, pdf, prev, diffuse, Ls, Ld), ev
+    return PathState(nxt, pdf, prev, diffuse, Ls, Ld, drop, ps.walk), ev
+
+
+def _walk(scene: Scene, table, ps: PathState, ev: Event, seed, pid):
+    """The random walk through the medium the path is in (if any; `_random_walk.walk`,
+    as with Whitted transport), before the path's next step. The light the walk gathers
+    (its next-event estimates, lights inside the medium) joins the component of the path
+    so far with weight 1; a walked path's next segment starts at a scattering vertex, not
+    a diffuse one (pdf 0: a light or the environment it meets has MIS weight 1). Returns
+    the state, the translucent event list, and the event where the walk ended on a
+    surface inside the medium (kind 1 diffuse, 2 translucent, 0 none)."""
+    from . import _random_walk
+
+    st = ps.path
+    st_w, ev_w, ws = _random_walk.walk(scene, table, _random_walk.media(scene), st._replace(L=jnp.zeros_like(st.L)),
+                                       _empty_event(scene), ps.walk, seed, pid)
+    walked = ws.iters > ps.walk.iters
+    counted = jnp.zeros((), bool)  # the walk's next-event estimation covers the lights it may meet next
+    Lw = st_w.L
+    ps = ps._replace(path=st_w._replace(L=st.L), pdf=jnp.where(walked, 0.0, ps.pdf),
+                     Ls=ps.Ls + jnp.where(ps.diffuse, 0.0, Lw), Ld=ps.Ld + jnp.where(ps.diffuse, Lw, 0.0),
+                     drop=jnp.where(walked, counted, ps.drop), walk=ws)
+    return ps, _pick(ev_w.kind == 2, ev_w, ev), ev_w
 
 
 def trace_path(scene: Scene, table, paths: Path, seed, pids):
@@ -275,7 +309,13 @@ def trace_path(scene: Scene, table, paths: Path, seed, pids):
     dt = scene.dtype
     evs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (R, *x.shape)), _empty_event(scene))
     z3 = jnp.zeros((R, 3), dt)
-    ps = PathState(paths, jnp.zeros((R,), dt), z3, jnp.zeros((R,), bool), z3, z3)
+    no = jnp.zeros((R,), bool)
+    ws = None
+    if scene.structure.has_model("random_walk"):
+        from ._random_walk import empty_stats
+
+        ws = empty_stats(scene, R)
+    ps = PathState(paths, jnp.zeros((R,), dt), z3, no, z3, z3, no, ws)
     one = jax.vmap(lambda p, e, q, b: _step(scene, table, p, e, seed, q, b), in_axes=(0, 0, 0, None))
 
     def step(carry, b):
@@ -292,6 +332,10 @@ def path_components(scene: Scene, table, paths: Path, seed, pid) -> dict:
     z = jnp.zeros_like(ps.Ls)
     out = {"specular": ps.Ls, "diffuse": ps.Ld, "diffusion": z, "single": z, "irradiance": z}
     out.update(shade_bssrdf_events(scene, table, ev, seed, pid))
+    if ps.walk is not None:  # random-walk counters, as with Whitted transport
+        dt = scene.dtype
+        out.update(walk_events=ps.walk.events.astype(dt)[:, None], walk_iterations=ps.walk.iters.astype(dt)[:, None],
+                   walk_capped=ps.walk.capped)
     return out
 
 
