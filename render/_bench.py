@@ -98,6 +98,8 @@ def ray_queries_per_sample(scene) -> int:
       (``2**n_steps - 1`` nodes) with ``branching="tree"``; one terminal event per path,
       one per tree node;
     * a diffuse event (scene with diffuse shapes): one shadow ray per light sample;
+    * random-walk iterations are counted apart, measured (`walk_ray_queries_per_sample`;
+      `bench` adds them);
     * a translucent event: ``sss_samples`` probe rays plus a shadow ray per light sample at
       each probe point; with single scattering one exit ray along the refracted view ray
       and, per single-scattering sample (``single_samples``, default ``sss_samples``) and
@@ -115,6 +117,40 @@ def ray_queries_per_sample(scene) -> int:
         nodes, events = steps, 1
     per_event = ray_queries_per_event(scene)
     return nodes + events * per_event
+
+
+def walk_queries_per_iteration(scene) -> int:
+    """Ray queries of one random-walk iteration (`_random_walk.walk`): its `nearest_hit`,
+    plus, where the walk's next-event estimation can connect (a random-walk sphere or
+    plane), one shadow ray per point and directional light (`_random_walk._nee`)."""
+    from ._geometry import layout
+    from ._random_walk import random_walk_slots
+
+    lay = layout(scene.structure)
+    kinds = {int(lay.kind[s]) for s in np.flatnonzero(random_walk_slots(scene.structure))}
+    delta = scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0]
+    return 1 + (delta if kinds & {0, 1} else 0)
+
+
+def walk_iterations_per_sample(scene, key=None) -> float:
+    """Random-walk iterations per camera sample of `scene` rendered with `key` (its
+    `walk_iterations` AOV, averaged; 0 without random-walk media). Their number depends on
+    the paths, so it is measured: one render with AOVs (compiled apart)."""
+    if not scene.structure.has_model("random_walk"):
+        return 0.0
+    from ._integrator import render
+
+    out = render(scene, _key(scene, key), aovs=True)
+    return float(np.mean(np.asarray(out["walk_iterations"], np.float64)))
+
+
+def walk_ray_queries_per_sample(scene, key=None) -> float:
+    """Ray queries of the random walks per camera sample (iterations measured by
+    `walk_iterations_per_sample`, times `walk_queries_per_iteration`): the work of the
+    walks that actually ran, not of the masked lanes a chunk carries while its longest
+    walk goes on."""
+    it = walk_iterations_per_sample(scene, key)
+    return it * walk_queries_per_iteration(scene) if it else 0.0
 
 
 # -- compiling and timing ------------------------------------------------------------------
@@ -206,12 +242,14 @@ class BenchResult:
     render_min_s: float
     times: list[float]
     samples_per_s: float  # camera samples per second (width * height * spp / render_s)
-    ray_queries_per_sample: int
+    ray_queries_per_sample: float  # the fixed-shape program's (an int), plus the random walks' (measured)
     rays_per_s: float  # ray queries per second (see ray_queries_per_sample)
     peak_rss_mb: float
     xla_temp_mb: float | None
     device_memory: dict | None
     image_mean: float
+    walk_iterations_per_sample: float = 0.0  # random-walk iterations (one ray query each, and
+    #                                          a shadow ray per delta light where NEE connects)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -238,7 +276,10 @@ def bench(scene, *, repeat: int = 5, key=None, compiled: CompiledRender | None =
     times, img = time_calls(c, scene, repeat, keys=[key] * repeat)
     med = statistics.median(times)
     n = camera_samples(scene)
+    walk_it = walk_iterations_per_sample(scene, key)
     q = ray_queries_per_sample(scene)
+    if walk_it:
+        q = q + walk_it * walk_queries_per_iteration(scene)
     s = scene.settings
     return BenchResult(
         scene=scene.source, width=scene.camera.width, height=scene.camera.height, spp=s.spp,
@@ -248,7 +289,7 @@ def bench(scene, *, repeat: int = 5, key=None, compiled: CompiledRender | None =
         render_s=med, render_min_s=min(times), times=times,
         samples_per_s=n / med, ray_queries_per_sample=q, rays_per_s=n * q / med,
         peak_rss_mb=peak_rss_mb(), xla_temp_mb=c.temp_mb, device_memory=device_memory_mb(),
-        image_mean=float(np.mean(np.asarray(img))),
+        image_mean=float(np.mean(np.asarray(img))), walk_iterations_per_sample=walk_it,
     )
 
 
@@ -332,7 +373,8 @@ def format_result(r: BenchResult) -> str:
         f"compile      {r.compile_s:8.2f} s  (trace+lower {r.lower_s:.2f} s, XLA {r.xla_compile_s:.2f} s)",
         f"render       {r.render_s:8.4f} s  median of {len(r.times)} (min {r.render_min_s:.4f}, max {max(r.times):.4f})",
         f"throughput   {r.samples_per_s:8.3g} camera samples/s, {r.rays_per_s:.3g} ray queries/s "
-        f"({r.ray_queries_per_sample} per sample)",
+        f"({r.ray_queries_per_sample:.6g} per sample"
+        + (f", {r.walk_iterations_per_sample:.4g} random-walk iterations" if r.walk_iterations_per_sample else "") + ")",
         f"memory       {mem}",
     ]
     return "\n".join(lines)
