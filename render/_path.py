@@ -36,6 +36,26 @@ complete at every depth. Russian roulette after `RR_DEPTH` bounces (survival pro
 largest channel of the throughput, at most 1; weight 1 / that) keeps the estimate
 unbiased.
 
+Random-walk media (``model = "random_walk"``): a path inside one walks through it
+(`_random_walk.walk`, as with Whitted transport) before its next step, until it leaves
+(then it goes on as a path-traced path: glass, lights, the environment, diffuse surfaces
+that sample their BSDF), is absorbed, or ends on a surface inside the medium (a diffuse
+one is a diffuse vertex like any other: next-event estimation and a BSDF sample from
+there). Light reaches the medium along the path itself: from diffuse surfaces that the
+paths leaving it meet (the milk lights the table and the table the milk), and from point
+and directional lights by the walk's next-event estimation. A walk's scattering vertex is
+not a diffuse vertex: the segment after a walk has pdf 0, so a sphere light or the
+environment it meets counts with MIS weight 1 (no light sample from inside the walk
+covers them); `PathState.drop` marks paths whose next light or environment hit, up to
+their next diffuse vertex, next-event estimation at the walk's vertices has counted
+already (set in `_walk`; today never). Light the walk gathers (its next-event estimates)
+joins the component of the path so far: "specular" before any diffuse surface (as with
+Whitted transport, where the walk's light is in "specular"), "diffuse" after one. Walk
+events are not bounces: scattering and the reflections inside the medium do not count
+towards ``max_depth``; entering and leaving the medium are refractions and count, as
+with Whitted transport. The counters of the walk (`walk_events`, `walk_iterations`,
+`walk_capped`) are AOVs as with Whitted transport.
+
 Translucent (dipole) surfaces keep their BSSRDF: a path that meets one from outside
 reflects with probability F_r or ends there in the BSSRDF estimate, as with Whitted
 transport. The irradiance at its probe points remains next-event estimation only (light
@@ -44,7 +64,7 @@ that reaches milk via other surfaces, or focused by glass, is missing there).
 Components (`_integrator.COMPONENTS`): "specular" is light reaching the camera along a
 purely specular chain; "diffuse" is every contribution of paths that met at least one
 diffuse surface and end at a light or the environment (next-event estimation and
-BSDF-sampled hits, direct and indirect); "diffusion" and "single" are the BSSRDF terms at
+BSDF-sampled hits, direct and indirect, through random-walk media or not); "diffusion" and "single" are the BSSRDF terms at
 the translucent event that ends a path, whatever came before it.
 """
 
@@ -342,7 +362,9 @@ def path_components(scene: Scene, table, paths: Path, seed, pid) -> dict:
 def ray_queries_per_ray(scene: Scene) -> int:
     """Ray queries of one camera path (masked lanes included): per step a `nearest_hit`
     and, with diffuse shapes, a shadow ray per light sample; plus one translucent event
-    (`_integrator.ray_queries_per_event` less its diffuse part)."""
+    (`_integrator.ray_queries_per_event` less its diffuse part). Random-walk iterations
+    are not in it (their number depends on the paths: `_bench.walk_ray_queries_per_sample`
+    measures them)."""
     from ._integrator import ray_queries_per_event
 
     lights = scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0]

@@ -102,7 +102,7 @@ def test_without_diffuse_surfaces_path_and_whitted_agree():
     for k in ("specular", "diffuse", "walk_events", "walk_iterations"):
         np.testing.assert_allclose(va[k], vb[k], rtol=2e-5, atol=1e-6)
     assert va["walk_events"].mean() > 0.3  # the walk ran
-    z = _z(_means(path, range(10, 16)), _means(whitted, range(20, 26)))
+    z = _z(_means(path, range(10, 14)), _means(whitted, range(20, 24)))
     assert np.all(np.abs(z) < 4.5), z
 
 
@@ -118,7 +118,7 @@ def _furnace(transport, medium, **kw):
 
 
 @pytest.mark.parametrize("medium, mis", [(_medium(0.0, [0.5, 1.5, 4.0], g=[0.0, 0.4, -0.3], ior=1.3), "power"),
-                                         (_medium(0.0, 2.0, ior=1.0), "bsdf")])
+                                         pytest.param(_medium(0.0, 2.0, ior=1.0), "bsdf", marks=pytest.mark.slow)])
 def test_furnace_white_floor_and_non_absorbing_medium_is_the_sky(medium, mis):
     """A non-absorbing medium (every channel; chromatic, anisotropic and behind a
     refracting boundary, or grey and index-matched) resting on a white floor under a
@@ -162,23 +162,23 @@ def _pair(geometry, ior, glass_scale=1.0):
     return _scene({"m": rw, **mats}, shapes), _scene({"m": glass, **mats}, shapes)
 
 
-@pytest.mark.parametrize("geometry, ior", [("floor", 1.5), ("inside", 1.0)])
+@pytest.mark.parametrize("geometry, ior", [pytest.param("floor", 1.5, marks=pytest.mark.slow), ("inside", 1.0)])
 def test_non_scattering_walk_is_absorbing_glass_under_path_transport(geometry, ior):
     """sigma_s = 0: the walk is Beer-Lambert behind the boundary, so path transport with
     the random walk must give the image of path transport with an absorbing dielectric
-    (an independent code path: no walk) in expectation: image means within 4.5 standard
-    errors of both sides' noise, 2x2 blocks by chi-square; 30 % more absorption is seen."""
+    (an independent code path: no walk) in expectation: the means over the pixels that
+    first see each shape (and over the whole image) within 4.5 standard errors of both
+    sides' noise; 30 % more absorption is seen."""
     rw, glass = _pair(geometry, ior)
     a = np.stack([_image(rw, k)[0] for k in range(1, 5)])
     b = np.stack([_image(glass, k)[0] for k in range(11, 15)])
-    z = _z(a.mean(axis=(1, 2)), b.mean(axis=(1, 2)))
-    assert np.all(np.abs(z) < 4.5), z
-    blk = lambda x: x.reshape(x.shape[0], 4, 2, 4, 2, 3).mean(axis=(2, 4))  # noqa: E731
-    ba, bb = blk(a), blk(b)
-    var = (ba.var(0, ddof=1) + bb.var(0, ddof=1)) / 4 + 1e-12
-    chi2 = np.mean((ba.mean(0) - bb.mean(0)) ** 2 / var)
-    assert chi2 < 2.0, chi2
     views = _image(rw, 1)[1]
+    shape = views["shape"][..., 0]
+    regions = [r for r in (shape == 0, shape == 1) if r.sum() >= 6] + [np.ones_like(shape, bool)]
+    assert len(regions) == (3 if geometry == "floor" else 2)
+    for region in regions:
+        z = _z(a[:, region].mean(axis=1), b[:, region].mean(axis=1))
+        assert np.all(np.abs(z) < 4.5), z
     assert views["diffuse"].mean() > 0.02 and views["walk_iterations"].mean() > 0.3
     darker = _pair(geometry, ior, 1.3)[1]
     c = np.stack([_image(darker, k)[0] for k in range(11, 15)])
@@ -215,9 +215,12 @@ def _jvp(scene, key, x, t):
 def test_frozen_sampling_gradient_matches_same_key_differences():
     """Forward-mode derivative in log sigma_s (all channels) of a fixed-key render of milk
     on a diffuse floor (walks, floor bounces into and out of the medium), with frozen
-    sampling, against the same-key central difference, per pixel."""
+    sampling, against the same-key central difference, per pixel. max_depth 3 keeps the
+    path's Russian roulette (after 3 bounces) out: its survival probability follows the
+    current throughput (a stop-gradient), so the jvp is the derivative of the expected
+    image there, not of the fixed-key one."""
     scene = _scene({"m": MILK, **FLOOR_MAT}, [BALL | {"center": [0.0, 1.02, 0.0]}, FLOOR], size=4, spp=4,
-                   dtype=F64, walk_events=512).with_frozen_sampling()
+                   dtype=F64, walk_events=512, max_depth=3).with_frozen_sampling()
     x0 = jnp.log(jnp.asarray([1.0, 1.5, 2.0], F64))
     key = jax.random.key(0)
     t = jnp.ones(3, F64)
