@@ -262,3 +262,39 @@ def test_bench_counts_walk_iterations(transport):
     assert r.walk_iterations_per_sample == 1.0
     assert r.ray_queries_per_sample == _bench.ray_queries_per_sample(absorber) + 1.0
     assert "random-walk iterations" in _bench.format_result(r)
+
+
+# -- the glass of milk against Mitsuba 3 ----------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_glass_of_milk_matches_mitsuba_volumetric_reference():
+    """examples/scenes/glass_of_milk.toml with path transport and the random walk against
+    Mitsuba 3's volpathmis (tests/data/glass_of_milk_volpath_half_x4.exr: 8x8 blocks of the
+    full resolution, rendered here at 1/8 resolution, 30x40): the image mean within 3 %,
+    with our standard error of the mean (from two independent keys) under 1 % so that
+    the check has room, and the RMSE per block at the noise of both renders (ours from
+    the two keys, the reference's 3.84 % per pixel from its notes). max_depth 24: the
+    file's 10 ends light guided along the glass wall (about 3 % of the image, measured
+    with the same keys: benchmarks/glass_of_milk.py --max-depth). GLASSMILK_GOM_SPP (64)
+    samples per pixel per key: about 2 CPU-minutes."""
+    from render._image_io import read_image
+
+    ref = np.asarray(read_image(os.path.join(HERE, "data", "glass_of_milk_volpath_half_x4.exr")), np.float64)
+    spp = int(os.environ.get("GLASSMILK_GOM_SPP", "64"))
+    scene = render.load_scene(os.path.join(SCENES, "glass_of_milk.toml"), transport="path", sss_model="random_walk",
+                              spp=spp, max_depth=24, chunk_size=64, dtype=F32)
+    scene = scene.with_camera(width=scene.camera.width // 8, height=scene.camera.height // 8)
+    assert ref.shape == (scene.camera.height, scene.camera.width, 3)
+    a, b = (np.asarray(render.render(scene, jax.random.key(k)), np.float64) for k in (21, 22))
+    m_ref = ref.mean()
+    img = 0.5 * (a + b)
+    d = (a - b).mean(axis=-1)
+    se = np.std(d, ddof=1) / np.sqrt(d.size) / 2 / m_ref  # of the image mean, relative
+    rel_mean = img.mean() / m_ref - 1
+    noise = np.hypot(np.sqrt(np.mean((a - b) ** 2) / 4) / m_ref, 0.03843)
+    rmse = np.sqrt(np.mean((img - ref) ** 2)) / m_ref
+    print(f"spp {spp}: mean {rel_mean:+.4f} +- {se:.4f}, rmse {rmse:.4f}, combined noise {noise:.4f}")
+    assert np.all(np.isfinite(img)) and se < 0.01
+    assert abs(rel_mean) < 0.03
+    assert rmse < 1.3 * noise
