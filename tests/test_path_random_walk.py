@@ -274,16 +274,17 @@ def test_glass_of_milk_matches_mitsuba_volumetric_reference():
     full resolution, rendered here at 1/8 resolution, 30x40): the image mean within 3 %,
     with our standard error of the mean (from two independent keys) under 1 % so that
     the check has room, and the RMSE per block at the noise of both renders (ours from
-    the two keys, the reference's 3.84 % per pixel from its notes). max_depth 24: the
-    file's 10 ends light guided along the glass wall (about 3 % of the image, measured
-    with the same keys: benchmarks/glass_of_milk.py --max-depth). GLASSMILK_GOM_SPP (64)
-    samples per pixel per key: about 2 CPU-minutes."""
+    the two keys, the reference's 3.84 % per pixel from its notes). max_depth 40: the
+    file's 10 ends paths that the reference follows (reflections inside the glass wall,
+    table and milk lighting each other): -3.3 % of the image at 10, -0.4 % at 24 against
+    40, measured with the same keys (benchmarks/glass_of_milk.py --max-depth; docs/
+    benchmarks.md). GLASSMILK_GOM_SPP (128) samples per pixel per key: about 4 CPU-minutes."""
     from render._image_io import read_image
 
     ref = np.asarray(read_image(os.path.join(HERE, "data", "glass_of_milk_volpath_half_x4.exr")), np.float64)
-    spp = int(os.environ.get("GLASSMILK_GOM_SPP", "64"))
+    spp = int(os.environ.get("GLASSMILK_GOM_SPP", "128"))
     scene = render.load_scene(os.path.join(SCENES, "glass_of_milk.toml"), transport="path", sss_model="random_walk",
-                              spp=spp, max_depth=24, chunk_size=64, dtype=F32)
+                              spp=spp, max_depth=40, chunk_size=64, dtype=F32)
     scene = scene.with_camera(width=scene.camera.width // 8, height=scene.camera.height // 8)
     assert ref.shape == (scene.camera.height, scene.camera.width, 3)
     a, b = (np.asarray(render.render(scene, jax.random.key(k)), np.float64) for k in (21, 22))
