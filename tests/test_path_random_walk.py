@@ -188,14 +188,28 @@ def test_non_scattering_walk_is_absorbing_glass_under_path_transport(geometry, i
 # -- determinism, finiteness, gradients ----------------------------------------------------------
 
 
-def test_same_key_same_image_and_no_nan():
-    scene = _scene({"m": MILK, **FLOOR_MAT}, [BALL | {"center": [0.0, 1.02, 0.0]}, FLOOR])
+POINT = [{"type": "point", "position": [-2.0, 4.0, 2.0], "intensity": 20.0}]
+
+
+def test_same_key_same_image_no_nan_and_the_specular_component():
+    """Same key, same image; no NaN in any view; the components add up to the image. Up
+    to its first diffuse surface a path-transport path is the Whitted one (the same
+    random numbers): with the same key the "specular" components (light before any
+    diffuse surface: the walk's next-event estimates of the point light included) are
+    equal, and path transport's "diffuse" holds more (the floor's inter-reflection)."""
+    scene = _scene({"m": MILK, **FLOOR_MAT}, [BALL | {"center": [0.0, 1.02, 0.0]}, FLOOR], lights=SKY_AND_SUN + POINT)
     a, va = _image(scene, 3)
     b, _ = _image(scene, 3)
     c, _ = _image(scene, 4)
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     assert all(np.all(np.isfinite(v)) for v in va.values())
     np.testing.assert_allclose(sum(va[k] for k in COMPONENTS), a, rtol=1e-6, atol=1e-7)
+    whitted = _scene({"m": MILK, **FLOOR_MAT}, [BALL | {"center": [0.0, 1.02, 0.0]}, FLOOR],
+                     lights=SKY_AND_SUN + POINT, transport="whitted")
+    _, vw = _image(whitted, 3)
+    assert va["specular"].mean() > 0.02
+    np.testing.assert_allclose(va["specular"], vw["specular"], rtol=2e-5, atol=1e-6)
+    assert va["diffuse"].mean() > 1.02 * vw["diffuse"].mean()
 
 
 def _set(scene, x):
