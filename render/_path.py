@@ -46,9 +46,10 @@ paths leaving it meet (the milk lights the table and the table the milk), and fr
 and directional lights by the walk's next-event estimation. A walk's scattering vertex is
 not a diffuse vertex: the segment after a walk has pdf 0, so a sphere light or the
 environment it meets counts with MIS weight 1 (no light sample from inside the walk
-covers them); `PathState.drop` marks paths whose next light or environment hit, up to
-their next diffuse vertex, next-event estimation at the walk's vertices has counted
-already (set in `_walk`; today never). Light the walk gathers (its next-event estimates)
+covers them); `PathState.drop` marks paths whose next light or environment hit
+(straight on from the walk, through index-matched and pass-through surfaces only)
+next-event estimation at the walk's vertices has counted already (set in `_walk`; today
+never). Light the walk gathers (its next-event estimates)
 joins the component of the path so far: "specular" before any diffuse surface (as with
 Whitted transport, where the walk's light is in "specular"), "diffuse" after one. Walk
 events are not bounces: scattering and the reflections inside the medium do not count
@@ -96,8 +97,9 @@ class PathState(NamedTuple):
     diffuse: jnp.ndarray  # the path has met a diffuse surface
     Ls: jnp.ndarray  # (3,) "specular" component gathered so far
     Ld: jnp.ndarray  # (3,) "diffuse" component gathered so far
-    drop: jnp.ndarray  # a light or the environment met before the next diffuse vertex adds
-    #                    nothing: next-event estimation at the last walk's vertices counted it
+    drop: jnp.ndarray  # a light or the environment met next adds nothing: next-event
+    #                    estimation at the last walk's vertices counted it (kept through
+    #                    index-matched and pass-through surfaces only)
     walk: object = None  # `_random_walk.WalkStats` in scenes with random-walk media, else None
 
 
@@ -268,7 +270,7 @@ def _step(scene: Scene, table, ps: PathState, ev: Event, seed, pid, b):
     pdf = jnp.where(keep, ps.pdf, 0.0)
     prev = ps.prev
     diffuse = ps.diffuse
-    drop = ps.drop
+    drop = ps.drop & keep  # a walk's straight connections cross only such surfaces
     if scene.structure.has("diffuse"):
         # a diffuse vertex: met this step, or where the walk before it ended (a diffuse
         # surface inside a random-walk medium)
