@@ -154,9 +154,6 @@ def _check_random_walk(scene: Scene, materials) -> None:
                            f"in every channel, got {sigma_t.tolist()}")
     if scene.settings.branching == "tree":
         raise FitError(f'{scene.source}: branching = "tree" is not available with the random walk; use "random"')
-    if scene.settings.transport == "path":
-        raise FitError(f'{scene.source}: transport = "path" is not available with the random walk yet; '
-                       f'use "whitted"')
 
 
 def check_solver(solver: str, scenes: Sequence[Scene], materials: Sequence[str]) -> None:

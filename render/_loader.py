@@ -579,8 +579,6 @@ def _choose_auto(infos, mat_params, shapes, settings, tolerance: float, source: 
             why = "a channel with sigma_a + sigma_s = 0"
         elif settings.branching == "tree":
             why = 'branching = "tree"'
-        elif settings.transport == "path":
-            why = 'transport = "path"'
         c = choose(info.name, params["sigma_a"], params["sigma_s"], params["g"], params["ior"], params["mm_per_unit"],
                    [_extent(s.kind, p) for _, s, p in mine], any(_nested(w, s, p, shapes) for w, s, p in mine),
                    tolerance, random_walk=why, single_scattering=info.single_scattering)
@@ -596,9 +594,6 @@ def _check_random_walk(name, params, settings, source):
     if settings.branching == "tree":
         _fail(source, "render", 'branching = "tree" is not available with random-walk materials '
               f'(material {name!r}); use branching = "random"')
-    if settings.transport == "path":
-        _fail(source, "render", 'transport = "path" is not available with random-walk materials yet '
-              f'(material {name!r}): use transport = "whitted" (the walk itself is exact transport inside the medium)')
 
 
 def scene_from_dict(data: dict[str, Any], *, source: str = "<dict>", dtype=None, sss_model: str | None = None,

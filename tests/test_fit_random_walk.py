@@ -116,8 +116,7 @@ def test_random_walk_refuses_what_it_cannot_render(scene_file):
     dip = render.load_scene(scene_file, dtype=F32, sss_model="dipole")
     with pytest.raises(fit.FitError, match='branching = "tree"'):
         with_model(dip.with_settings(branching="tree"), "random_walk")
-    with pytest.raises(fit.FitError, match='transport = "path"'):
-        with_model(dip.with_settings(transport="path"), "random_walk")
+    assert with_model(dip.with_settings(transport="path"), "random_walk").settings.transport == "path"
 
 
 def test_models_are_parsed_and_checked():

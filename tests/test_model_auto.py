@@ -131,8 +131,10 @@ def test_index_matched_medium_uses_the_matched_rows():
 
 def test_without_the_random_walk_auto_takes_the_least_error_and_says_why():
     c = choice(sphere_scene({"preset": "ketchup"}, radius=2.0, transport="path"))
+    assert c.model == "random_walk"  # path transport walks random-walk media too
+    c = choice(sphere_scene({"preset": "ketchup"}, radius=2.0), branching="tree")
     assert c.model in ("dipole", "pbd")
-    assert 'random walk not available: transport = "path"' in c.line()
+    assert 'random walk not available: branching = "tree"' in c.line()
 
 
 def test_expected_error_is_the_table_at_its_points_and_between_them():

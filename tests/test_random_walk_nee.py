@@ -231,3 +231,20 @@ def test_frozen_sampling_gradients_with_nee_match_same_key_differences():
         scale = np.max(np.abs(fd))
         assert scale > 0 and np.all(np.isfinite(dy))
         assert np.all(np.abs(dy - fd) <= 1e-5 * np.abs(fd) + 1e-7 * scale), np.max(np.abs(dy - fd)) / scale
+
+
+@pytest.mark.slow  # two more compiled programs (path transport), ~2 min on 2 cores
+def test_nee_under_path_transport_is_the_same_image_in_expectation():
+    """Path transport honours the exclusion flag (render/_path.py `_walk`: a walked
+    segment whose light or sky NEE counted adds nothing when it arrives): with NEE on
+    and off, the same image in expectation, on a diffuse floor (whose BSDF-sampled paths
+    into the medium and out again go through the walk as well)."""
+    floor = [{"type": "plane", "point": [0.0, -1.01, 0.0], "normal": [0.0, 1.0, 0.0], "material": "floor"}]
+    kw = dict(materials={"floor": {"type": "diffuse", "albedo": [0.6, 0.6, 0.6]}}, transport="path", max_depth=6,
+              light_radius=0.25, env=0.3, radiance=20.0, eye=(0.0, 0.5, 5.0))
+    on = _keys(_scene(BALL + floor, nee=True, **kw), range(0, 8))
+    off = _keys(_scene(BALL + floor, nee=False, **kw), range(100, 164))
+    z, m_on, m_off, se = _agree(on, off)
+    print(f"path transport: on {m_on} off {m_off} +- {se}, z {z}")
+    assert np.all(np.abs(z) < 4.5), (z, m_on, m_off)
+    assert np.all(se < 0.03 * m_on), (m_on, se)
