@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tomllib
 
 import equinox as eqx
@@ -200,31 +201,58 @@ def test_recovers_marble_from_every_coefficient_off_by_2x():
 
 # Fit of the dipole to Mitsuba 3's volumetric path tracing of milk_sphere (whole milk,
 # sigma_t = sigma_a + sigma_s', isotropic), 8x8 blocks = the scene at 1/8 resolution
-# (24x24), 16 spp, 32 sss samples, seed 0, from the measured coefficients. Recorded by
-# this code (a REGRESSION GUARD, printed in the README and docs/fitting.md): fitted /
-# measured. The independent checks are the qualitative claims (far less absorption,
-# 17-49% less scattering) and that the fit does not leave more error than the measured
-# coefficients do.
-MITSUBA_RECORDED = dict(
-    # with the noise-floor stopping rule (fit/_lm.py); before it, 0.000 / 0.046 / 0.310 and
-    # 0.828 / 0.675 / 0.506: R and G sigma_a are undetermined by this image (the fit says so)
-    sigma_a=[0.017, 0.061, 0.310],
-    sigma_s_prime=[0.830, 0.679, 0.507],
-    rel_rmse=0.1488,  # at the measured coefficients: 0.1520
-)
+# (24x24), 16 spp, 32 sss samples, seed 0, from the measured coefficients. The README's
+# table ("| fitted / measured | R | G | B |", read from README.md by tests/_readme.py) and
+# sentence ("The relative RMSE left is X (Y at the measured values") are this code's own
+# output: a REGRESSION GUARD (the configuration is deterministic), printed in the README
+# and docs/fitting.md. The independent checks are the qualitative claims (far less
+# absorption, 17-49% less scattering) and that the fit does not leave more error than the
+# measured coefficients do.
+
+
+def _mitsuba_fit_table():
+    """{"sigma_a": [(ratio, se, ratio's printed digit), ...R, G, B], "sigma_s'": ...} and
+    the two RMSEs of the README's sentence."""
+    from _readme import README, printed_to, table
+
+    t = table("fitted / measured", "R", "G", "B")
+    out = {}
+    for row in t.rows:
+        cells = []
+        for cell in row[1:4]:
+            m = re.fullmatch(r"([\d.]+)\s*\(\+-\s*([\d.]+)\)", cell.strip())
+            assert m, f"README.md: fitted / measured table: {cell!r} is not 'RATIO (+- SE)'"
+            cells.append((float(m.group(1)), float(m.group(2)), printed_to(m.group(1))))
+        out[row[0]] = cells
+    with open(README, encoding="utf-8") as f:
+        m = re.search(r"relative RMSE left is ([\d.]+) \(([\d.]+) at the measured values", f.read())
+    assert m, "README.md: the sentence 'The relative RMSE left is X (Y at the measured values' is not found"
+    return out, (m.group(1), m.group(2))
+
+
+def test_mitsuba_fit_table_reads():
+    """The README's Mitsuba-fit table and RMSE sentence parse (checked by the slow fit
+    below; this keeps a reworded table from silently escaping it)."""
+    rows, (rmse, at_measured) = _mitsuba_fit_table()
+    assert set(rows) == {"sigma_a", "sigma_s'"} and all(len(v) == 3 for v in rows.values())
+    assert float(rmse) <= float(at_measured)
 
 
 @pytest.mark.slow
 def test_fit_to_the_mitsuba_volumetric_reference():
     """How the dipole's bias looks to the inverse problem: fitting the dipole to the
-    volumetric reference moves sigma_a to 0-30% of the measured value (its standard
-    errors are 0.2-0.4 of the measured value: barely determined) and sigma_s' down by
-    17-49%, and leaves a relative RMSE of 0.149 (0.152 at the measured coefficients; both
-    include our own noise at this setting). Regression guard: the README's printed
-    ratios +- 0.01 (two decimals: rounding 0.005; the configuration is deterministic),
-    the RMSE + 0.001. Independent of the recorded numbers: every sigma_a ratio below 0.5
-    and every sigma_s' ratio below 0.9 (the claim), and the fitted RMSE below the RMSE at
-    the measured coefficients (the fit minimises it)."""
+    volumetric reference moves sigma_a far below the measured value (its standard errors
+    are a large part of it: barely determined) and sigma_s' down by 17-49%, and leaves a
+    relative RMSE of 0.149 (0.152 at the measured coefficients; both include our own
+    noise at this setting). Regression guard: the README's printed ratios and standard
+    errors to their printed digit + 0.005 (the configuration is deterministic; the rest
+    is float32 summation order), the RMSEs to theirs + 0.001. Independent of the printed
+    numbers: every sigma_a ratio below 0.5 and every sigma_s' ratio below 0.9 (the
+    claim), and the fitted RMSE below the RMSE at the measured coefficients (the fit
+    minimises it)."""
+    from _readme import printed_to
+
+    doc, (doc_rmse, doc_rmse_measured) = _mitsuba_fit_table()
     ref = read_image(os.path.join(HERE, "data", "milk_sphere_volpath_x8.exr"))
     scene = render.load_scene(os.path.join(SCENES, "milk_sphere.toml"), dtype=F32, spp=16, sss_samples=32)
     scene = scene.with_camera(width=scene.camera.width // 8, height=scene.camera.height // 8)
@@ -232,16 +260,24 @@ def test_fit_to_the_mitsuba_volumetric_reference():
     res = fit.fit_materials(scene, ref, "milk", max_steps=60)
     m = res.materials["milk"]
     print(res.summary())
-    ra, rs = m.sigma_a / whole.sigma_a, m.sigma_s_prime / (whole.sigma_s * (1 - whole.g))
-    print("fitted / measured: sigma_a", ra, "sigma_s'", rs, "rel RMSE", res.rel_rmse)
-    np.testing.assert_allclose(rs, MITSUBA_RECORDED["sigma_s_prime"], atol=0.01)
-    np.testing.assert_allclose(ra, MITSUBA_RECORDED["sigma_a"], atol=0.01)
-    assert res.rel_rmse[0] <= MITSUBA_RECORDED["rel_rmse"] + 0.001
+    sp_measured = whole.sigma_s * (1 - whole.g)
+    ra, rs = m.sigma_a / whole.sigma_a, m.sigma_s_prime / sp_measured
+    # the standard error of sigma_s' = sigma_s (1 - g) at fixed g
+    ea, es = m.sigma_a_err / whole.sigma_a, m.sigma_s_err * (1 - whole.g) / sp_measured
+    print("fitted / measured: sigma_a", ra, "+-", ea, "sigma_s'", rs, "+-", es, "rel RMSE", res.rel_rmse)
+    for key, val, err in (("sigma_a", ra, ea), ("sigma_s'", rs, es)):
+        for c in range(3):
+            r_doc, e_doc, digit = doc[key][c]
+            assert abs(val[c] - r_doc) <= digit + 0.005, (key, "RGB"[c], val[c], r_doc)
+            assert abs(err[c] - e_doc) <= digit + 0.005, (key, "RGB"[c], "standard error", err[c], e_doc)
+    assert abs(res.rel_rmse[0] - float(doc_rmse)) <= printed_to(doc_rmse) + 0.001
     assert np.all(ra < 0.5) and np.all(rs < 0.9)
     at_measured = render.render(scene)
     from render._metrics import relative_rmse
 
-    assert res.rel_rmse[0] < relative_rmse(np.asarray(at_measured), ref)
+    rmse_measured = relative_rmse(np.asarray(at_measured), ref)
+    assert abs(rmse_measured - float(doc_rmse_measured)) <= printed_to(doc_rmse_measured) + 0.001
+    assert res.rel_rmse[0] < rmse_measured
 
 
 # --- bad input -------------------------------------------------------------------------

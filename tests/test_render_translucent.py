@@ -14,7 +14,7 @@ import dipole
 import render
 from render._image_io import read_image
 
-from _model_error import DIPOLE_VS_VOLPATH, PRINTED_TO, ModelError
+from _model_error import ACCURACY_SPP, ACCURACY_SSS, DIPOLE_VS_VOLPATH, PRINTED_TO, ModelError
 
 HERE = os.path.dirname(__file__)
 SCENES = os.path.join(HERE, "..", "examples", "scenes")
@@ -114,7 +114,7 @@ def _reduced(name, k, **over):
 
 # The dipole (diffusion + single scattering) against Mitsuba 3's volumetric path tracer on
 # 8x8 blocks (our render at 1/8 resolution, whose pixels are 8x8 block averages), checked
-# against the documented model error (tests/_model_error.py, the README's accuracy table)
+# against the documented model error (the README's accuracy table, read by tests/_model_error.py)
 # with a bound from the noise of both renders, so that it holds for any seed.
 VOLPATH = {
     # name: (reference file, its notes, the block size of the render the file's pixels are)
@@ -162,30 +162,47 @@ def volpath_statistics(img_a, img_b, ref, ref_noise):
                 excess=float((e2 - h2).mean()), se_excess=float((e2 - h2).std(ddof=1) / np.sqrt(npix)))
 
 
-def assert_within_model_error(st, doc: ModelError, name: str):
-    """Mean error: |ours - documented| <= K_SE sqrt(2 se_ours^2 + se_ref^2) + rounding.
-    Our noise enters twice, this measurement's and the documented one's (taken with at
-    least as many samples, so with at most our variance); the reference's noise is common
-    to both (same file) and is counted once, to be safe.
+def doc_variance(doc_spp: int, doc_sss: int, spp: int, sss: int) -> float:
+    """A bound on the variance of a documented measurement (one render at doc_spp x
+    doc_sss) in units of the variance of the average of our two renders at spp x sss:
+    1 when it had at least twice our camera samples and as many sss samples, 2 when it
+    had at least ours of each (one render at our setting)."""
+    if doc_sss >= sss and doc_spp >= 2 * spp:
+        return 1.0
+    if doc_sss >= sss and doc_spp >= spp:
+        return 2.0
+    raise AssertionError(f"README.md: the table was measured at {doc_spp} spp x {doc_sss} sss samples, fewer than "
+                         f"the test's {spp} x {sss}: its noise is not bounded by ours (raise the table's setting)")
+
+
+def assert_within_model_error(st, doc: ModelError, name: str, doc_var: float = 1.0):
+    """Mean error: |ours - documented| <= K_SE sqrt((1 + doc_var) se_ours^2 + se_ref^2) +
+    rounding. Our noise enters for this measurement and, scaled, for the documented one:
+    `doc_var` bounds the documented measurement's variance in units of ours (1: taken
+    with at least twice the camera samples of one of our two renders and as many sss
+    samples, so with at most the variance of their average; 2: one render at our
+    per-render setting); the reference's noise is common to both (same file) and is
+    counted once, to be safe.
 
     RMSE: the documented rmse_doc^2 = model^2 + ref_noise^2 + var_doc, where var_doc is
-    our noise at the documented setting, 0 <= var_doc <= var_ours. Our `excess` estimates
-    model^2 + ref_noise^2, so it lies in [rmse_doc^2 - var_ours, rmse_doc^2], each end
-    widened by K_SE standard errors and the documented value's rounding."""
+    our noise at the documented setting, 0 <= var_doc <= doc_var var_ours. Our `excess`
+    estimates model^2 + ref_noise^2, so it lies in [rmse_doc^2 - doc_var var_ours,
+    rmse_doc^2], each end widened by K_SE standard errors and the documented value's
+    rounding."""
     me = st["mean_error"]
-    se = np.sqrt(2 * st["se_ours"] ** 2 + st["se_ref"] ** 2)
-    bound = K_SE * se + PRINTED_TO
+    rounding = getattr(doc, "printed_to", PRINTED_TO)
+    se = np.sqrt((1 + doc_var) * st["se_ours"] ** 2 + st["se_ref"] ** 2)
+    bound = K_SE * se + rounding
     assert abs(me - doc.mean_error) <= bound, (
-        f"{name}: mean error {me:+.4f} vs documented {doc.mean_error:+.4f} (model error table, "
-        f"tests/_model_error.py): |diff| {abs(me - doc.mean_error):.4f} > bound {bound:.4f} "
-        f"({K_SE:g} SE = {K_SE * se:.4f})")
+        f"{name}: mean error {me:+.4f} vs documented {doc.mean_error:+.4f} (README.md's table): "
+        f"|diff| {abs(me - doc.mean_error):.4f} > bound {bound:.4f} ({K_SE:g} SE = {K_SE * se:.4f})")
     slack = K_SE * st["se_excess"]
-    hi = (doc.rel_rmse + PRINTED_TO) ** 2 + slack
-    lo = (doc.rel_rmse - PRINTED_TO) ** 2 - st["var_ours"] - slack
+    hi = (doc.rel_rmse + rounding) ** 2 + slack
+    lo = max(doc.rel_rmse - rounding, 0.0) ** 2 - doc_var * st["var_ours"] - slack
     assert lo <= st["excess"] <= hi, (
         f"{name}: relative RMSE {np.sqrt(st['rmse2']):.4f}, our noise {np.sqrt(st['var_ours']):.4f}: the "
         f"model + reference part {st['excess']:.5f} is outside [{lo:.5f}, {hi:.5f}] (documented RMSE "
-        f"{doc.rel_rmse:.4f})")
+        f"{doc.rel_rmse:.4f}, README.md)")
 
 
 # glass_of_milk (slow) costs ~12x milk_sphere per render: one pair of keys at 32 spp
@@ -208,4 +225,5 @@ def test_dipole_against_volumetric_reference(name, seed):
     b = np.asarray(render.render(scene, jax.random.key(seed + 1)))
     st = volpath_statistics(a, b, ref, _reference_noise(notes, block))
     print(name, seed, {k: round(v, 5) for k, v in st.items()})
-    assert_within_model_error(st, DIPOLE_VS_VOLPATH[name], name)
+    assert_within_model_error(st, DIPOLE_VS_VOLPATH[name], name,
+                              doc_variance(ACCURACY_SPP, ACCURACY_SSS, spp, VOLPATH_SSS))
