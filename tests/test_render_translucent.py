@@ -14,7 +14,7 @@ import dipole
 import render
 from render._image_io import read_image
 
-from _model_error import ACCURACY_SPP, ACCURACY_SSS, DIPOLE_VS_VOLPATH, PRINTED_TO, ModelError
+from _model_error import ACCURACY_SPP, ACCURACY_SSS, DIPOLE_VS_VOLPATH, LADDER, LADDER_SETTINGS, PRINTED_TO, ModelError
 
 HERE = os.path.dirname(__file__)
 SCENES = os.path.join(HERE, "..", "examples", "scenes")
@@ -214,9 +214,10 @@ VOLPATH_CASES = [pytest.param("glass_of_milk", 0, marks=pytest.mark.slow)] + [
 @pytest.mark.parametrize("name, seed", VOLPATH_CASES)
 def test_dipole_against_volumetric_reference(name, seed):
     """Two renders with independent keys (seed, seed + 1) at 64 spp (glass_of_milk: 32)
-    and 16 sss samples each, averaged, against the reference: the mean error and the relative RMSE agree
-    with the documented model error within the noise of both sides
-    (`assert_within_model_error`)."""
+    and 16 sss samples each, averaged, against the reference: the mean error and the
+    relative RMSE agree with the README's numbers within the noise of both sides
+    (`assert_within_model_error`): the accuracy table's "+ single scattering" columns and
+    the model ladder's "dipole+ss" row (read from README.md by tests/_model_error.py)."""
     ref_file, notes, block = VOLPATH[name]
     ref = read_image(os.path.join(HERE, "data", ref_file))
     spp = VOLPATH_SPP // 2 if name in SLOW else VOLPATH_SPP
@@ -225,5 +226,11 @@ def test_dipole_against_volumetric_reference(name, seed):
     b = np.asarray(render.render(scene, jax.random.key(seed + 1)))
     st = volpath_statistics(a, b, ref, _reference_noise(notes, block))
     print(name, seed, {k: round(v, 5) for k, v in st.items()})
-    assert_within_model_error(st, DIPOLE_VS_VOLPATH[name], name,
+    assert_within_model_error(st, DIPOLE_VS_VOLPATH[name], f"{name} (README accuracy table, + single scattering)",
                               doc_variance(ACCURACY_SPP, ACCURACY_SSS, spp, VOLPATH_SSS))
+    # the model ladder's "dipole+ss" row is the same computation (one render at the
+    # ladder's setting): checked with the same renders
+    if (name, "dipole+ss") in LADDER:
+        s = LADDER_SETTINGS
+        assert_within_model_error(st, LADDER[name, "dipole+ss"], f"{name} (README model ladder, dipole+ss)",
+                                  doc_variance(s.spp, s.sss_samples, spp, VOLPATH_SSS))
