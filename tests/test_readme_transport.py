@@ -26,7 +26,8 @@ def _transport_claims():
     --scene glass_of_milk --spp S --sss-samples N`)": {(transport, region): value} and
     the settings; or the same numbers from the table that script prints, where the README
     has it ("| transport | mean error: image | table | rest | ...")."""
-    text = open(README, encoding="utf-8").read()
+    with open(README, encoding="utf-8") as f:
+        text = f.read()
     try:
         t = table("transport", "mean error: image", "table")
     except AssertionError:
@@ -75,9 +76,7 @@ def test_glass_of_milk_whitted_against_path_transport():
             shapes.append(shape)
         a, b = imgs
         table_px = (shapes[0] == 0) & (shapes[1] == 0)
-        for region, mask in (("image", np.ones_like(table_px)), ("table", table_px)):
-            if (tr, region) not in claims:
-                continue
+        for region, mask in (("image", np.ones_like(table_px)), ("table", table_px), ("rest", ~table_px)):
             n = int(mask.sum())
             c = 0.5 * (a + b)
             mr = ref[mask].mean()
@@ -85,9 +84,11 @@ def test_glass_of_milk_whitted_against_path_transport():
             half = (0.5 * (a - b) / mr)[mask].mean(-1)
             se_ours = float(np.sqrt(np.sum(half**2)) / n)
             se_ref = ref_noise * ref.mean() / mr / np.sqrt(n)
-            bound = K_SE * np.sqrt(3 * se_ours**2 + se_ref**2) + printed_to(cells[tr, region])
-            print(tr, region, n, f"ours {me:+.4f} README {claims[tr, region]:+.4f} bound {bound:.4f}")
-            checked.append((tr, region, me, claims[tr, region], bound))
+            bound = K_SE * np.sqrt(3 * se_ours**2 + se_ref**2) + printed_to(cells.get((tr, region), "0.0%"))
+            print(tr, region, n, f"ours {me:+.4f} README {claims.get((tr, region), float('nan')):+.4f} "
+                  f"bound {bound:.4f}")
+            if (tr, region) in claims:
+                checked.append((tr, region, me, claims[tr, region], bound))
     for tr, region, me, doc, bound in checked:
         assert abs(me - doc) <= bound, f"{tr} {region}: {me:+.4f} vs README {doc:+.4f}, bound {bound:.4f}"
 
