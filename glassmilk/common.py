@@ -285,24 +285,24 @@ def distributed_request(args):
     if missing:
         raise UsageError(f"give --coordinator HOST:PORT, --num-processes N and --process-id I together "
                          f"(or --cluster); missing: {', '.join(missing)}")
-    from render._distributed import DistributedError, _check_address
+    from render import distributed
 
     try:
-        _check_address(coordinator)
-    except DistributedError as e:
+        distributed.check_address(coordinator)
+    except distributed.DistributedError as e:
         raise UsageError(f"--coordinator: {e}") from None
     return coordinator, n, pid
 
 
 def _join(request, cpu_devices) -> None:
-    from render._distributed import DistributedError, initialize
+    from render import distributed
 
     try:
         if request == "cluster":
-            initialize(cpu_devices=cpu_devices)
+            distributed.initialize(cpu_devices=cpu_devices)
         else:
-            initialize(*request, cpu_devices=cpu_devices)
-    except DistributedError as e:
+            distributed.initialize(*request, cpu_devices=cpu_devices)
+    except distributed.DistributedError as e:
         raise UsageError(str(e)) from None
 
 

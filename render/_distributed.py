@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 import re
 
-__all__ = ["DistributedError", "gather", "initialize", "is_main", "process_count", "process_index"]
+__all__ = ["DistributedError", "check_address", "gather", "initialize", "is_main", "process_count", "process_index"]
 
 
 class DistributedError(ValueError):
@@ -25,7 +25,8 @@ class DistributedError(ValueError):
 _ADDRESS = re.compile(r"^(?P<host>\[[0-9A-Fa-f:.]+\]|[^\s:\[\]]+):(?P<port>[0-9]{1,5})$")
 
 
-def _check_address(coordinator: str) -> None:
+def check_address(coordinator: str) -> None:
+    """Raise `DistributedError` unless `coordinator` is ``HOST:PORT`` (plain Python, no JAX)."""
     m = _ADDRESS.match(coordinator) if isinstance(coordinator, str) else None
     if m is None or not 1 <= int(m.group("port")) <= 65535:
         raise DistributedError(
@@ -109,7 +110,7 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     if cpu_devices is not None and (not isinstance(cpu_devices, int) or isinstance(cpu_devices, bool) or cpu_devices < 1):
         raise DistributedError(f"cpu_devices must be an integer >= 1, got {cpu_devices!r}")
     if coordinator is not None:
-        _check_address(coordinator)
+        check_address(coordinator)
 
     if num_processes == 1 and coordinator is None and process_id in (None, 0) and cpu_devices is None:
         return 0, 1  # one process: nothing to join

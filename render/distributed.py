@@ -14,6 +14,7 @@ docs/distributed.md says how to start the processes (by hand, under SLURM, on GP
 
 from ._distributed import (
     DistributedError as DistributedError,
+    check_address as check_address,
     gather as gather,
     initialize as initialize,
     is_main as is_main,
