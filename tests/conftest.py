@@ -28,3 +28,46 @@ def _free_compiled_programs():
     XLA's compiler (a segfault, not an error)."""
     yield
     jax.clear_caches()
+
+
+# Tests that run with the slow ones (CI runs both: `.ci/run`), to keep the default run, the
+# README's test command, under 10 minutes on 2 cores. Each is the longest of its kind in
+# the default run (its compile and render, 18-66 s here); what it checks is still checked
+# by CI, and the physics mutants' killers (tests/mutants.py) all stay in the default run.
+SLOW_BY_BUDGET = {
+    "tests/test_gradients.py::test_milk_gradients_with_frozen_sampling_match_same_key_differences[wholemilk]",
+    "tests/test_gradients.py::test_milk_gradients_are_derivatives_of_the_expected_image[wholemilk]",
+    "tests/test_gradients.py::test_glass_ior_gradients_match_finite_differences[1.5]",
+    "tests/test_gradients.py::test_frozen_sampling_elsewhere_is_unbiased",
+    "tests/test_render_forward.py::test_white_furnace_tree_is_exact[True]",
+    "tests/test_fit_examples.py::test_fit_photo_quick",
+    "tests/test_fit_examples.py::test_fit_marble_quick",
+    "tests/test_single_samples.py::test_default_is_sss_samples_and_an_explicit_count_changes_only_single_scattering",
+    "tests/test_fit_random_walk.py::test_random_walk_fit_recovers_an_inverse_crime",
+    "tests/test_fit_random_walk.py::test_ladder_from_the_command_line",
+    "tests/test_fit_auto.py::test_auto_fit_without_a_change_is_one_rung",
+    "tests/test_chunking.py::test_auto_chunk_image_equals_explicit_chunk_image",
+    "tests/test_fit_steps.py::test_jacobian_equals_the_linearisation",
+    "tests/test_path_random_walk.py::test_same_key_same_image_no_nan_and_the_specular_component",
+    "tests/test_random_walk_nee.py::test_furnace_with_nee_is_the_environment_within_noise",
+    "tests/test_render_pbd.py::test_gradients_are_finite_and_match_finite_differences_under_frozen_sampling",
+    "tests/test_render_pbd.py::test_slab_matches_the_integral_of_the_profile",
+    "tests/test_fit_photo.py::test_exposure_white_balance_and_light_scale_recovered_from_a_noise_free_target",
+    "tests/test_model_auto.py::test_a_cheaper_choice_is_within_the_tolerance_of_the_random_walk",
+    "tests/test_render_aov.py::test_sharded_render_equals_unsharded[milk_in_glass_sphere]",
+    "tests/test_render_aov.py::test_components_add_up_to_the_image[milk_in_glass_sphere-random]",
+    "tests/test_fit.py::test_fit_api_smoke",
+    "tests/test_fit.py::test_exposure_per_target",
+    "tests/test_render_translucent.py::test_marble_sphere_and_cylinder_match_side_on_and_are_never_black",
+}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    for item in items:
+        rel = pathlib.Path(str(item.path)).resolve().relative_to(root).as_posix()
+        if f"{rel}::{item.name}" in SLOW_BY_BUDGET:
+            item.add_marker(pytest.mark.slow)
