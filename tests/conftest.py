@@ -59,6 +59,13 @@ SLOW_BY_BUDGET = {
     "tests/test_fit.py::test_fit_api_smoke",
     "tests/test_fit.py::test_exposure_per_target",
     "tests/test_render_translucent.py::test_marble_sphere_and_cylinder_match_side_on_and_are_never_black",
+    "tests/test_gradients.py::test_milk_gradients_with_frozen_sampling_match_same_key_differences[albedo_near_1]",
+    "tests/test_gradients.py::test_milk_gradients_are_derivatives_of_the_expected_image[albedo_near_1]",
+    "tests/test_gradients.py::test_unfrozen_fixed_key_render_is_not_smooth_in_sigma_a",
+    "tests/test_examples.py::test_example_quick[milk_in_glass_cup]",
+    "tests/test_fit_photo.py::test_garbage_under_the_mask_changes_nothing_and_without_it_does",
+    "tests/test_render_aov.py::test_components_add_up_to_the_image[glass_sphere-tree]",
+    "tests/test_path_random_walk.py::test_bench_counts_walk_iterations[whitted]",
 }
 
 
