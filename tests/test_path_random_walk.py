@@ -170,8 +170,9 @@ def test_non_scattering_walk_is_absorbing_glass_under_path_transport(geometry, i
     first see each shape (and over the whole image) within 4.5 standard errors of both
     sides' noise; 30 % more absorption is seen."""
     rw, glass = _pair(geometry, ior)
-    a = np.stack([_image(rw, k)[0] for k in range(1, 5)])
-    b = np.stack([_image(glass, k)[0] for k in range(11, 15)])
+    n = 4 if geometry == "inside" else 10  # keys per side: enough for the spread's estimate of the noise
+    a = np.stack([_image(rw, k)[0] for k in range(1, 1 + n)])
+    b = np.stack([_image(glass, k)[0] for k in range(11, 11 + n)])
     views = _image(rw, 1)[1]
     shape = views["shape"][..., 0]
     regions = [r for r in (shape == 0, shape == 1) if r.sum() >= 6] + [np.ones_like(shape, bool)]
