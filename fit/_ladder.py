@@ -133,13 +133,10 @@ def with_model(scene: Scene, model: str) -> Scene:
     cannot render with the model."""
     if model not in TRANSLUCENT_MODELS:
         raise FitError(f"unknown model {model!r}; expected one of {', '.join(TRANSLUCENT_MODELS)}")
-    st = scene.structure
-    mats = tuple(dataclasses.replace(m, model=model) if m.mtype == "translucent" else m for m in st.materials)
-    if mats == st.materials:
+    names = [m.name for m in scene.structure.materials if m.mtype == "translucent"]
+    if all(scene.structure.material(n).model == model for n in names):
         return scene
-    if model == "random_walk":
-        _check_random_walk(scene, [m for m in st.materials if m.mtype == "translucent"])
-    return dataclasses.replace(scene, structure=dataclasses.replace(st, materials=mats))
+    return with_models(scene, {n: model for n in names})
 
 
 def _check_random_walk(scene: Scene, materials) -> None:

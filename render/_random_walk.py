@@ -287,14 +287,12 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
         n_pl = jax.vmap(lambda y: _media.current(table, inside_media(scene, y))[0])(pl.position)
         conn = jax.vmap(lambda y, n: connect(_connect.sphere_point, _connect.plane_point, y, eta=med.ior[i] / n))(
             pl.position, n_pl)
-        if conn is not None:
-            L = L + jnp.sum(pl.intensity * jax.vmap(arriving)(conn, n_pl), axis=0)
+        L = L + jnp.sum(pl.intensity * jax.vmap(arriving)(conn, n_pl), axis=0)
     if dl.direction.shape[0] and rw_kinds & {0, 1}:
         n_far, _ = _media.current(table, jnp.zeros_like(inside))  # directional lights: the outside medium
         conn = jax.vmap(lambda w: connect(_connect.sphere_direction, _connect.plane_direction, w,
                                           eta=med.ior[i] / n_far))(dl.direction)
-        if conn is not None:
-            L = L + jnp.sum(dl.irradiance * jax.vmap(lambda c: arriving(c, n_far))(conn), axis=0)
+        L = L + jnp.sum(dl.irradiance * jax.vmap(lambda c: arriving(c, n_far))(conn), axis=0)
     if K == 0:
         return L, jnp.asarray(False)
 

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import render
+from test_random_walk import _jvp, _value  # the same log-coefficient parameterisation
 
 HERE = os.path.dirname(__file__)
 SCENES = os.path.join(HERE, "..", "examples", "scenes")
@@ -195,20 +196,6 @@ def test_milk_sphere_with_nee_matches_mitsuba_volumetric_reference():
 
 
 # -- gradients ----------------------------------------------------------------------------
-
-
-def _set(scene, x):
-    return scene.with_material("m", sigma_a=jnp.exp(x[0:3]), sigma_s=jnp.exp(x[3:6]), g=x[6])
-
-
-@eqx.filter_jit
-def _value(scene, key, x):
-    return render.render(_set(scene, x), key)
-
-
-@eqx.filter_jit
-def _jvp(scene, key, x, t):
-    return jax.jvp(lambda x: render.render(_set(scene, x), key), (x,), (t,))
 
 
 @pytest.mark.slow
