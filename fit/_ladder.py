@@ -140,17 +140,16 @@ def with_model(scene: Scene, model: str) -> Scene:
 
 
 def _check_random_walk(scene: Scene, materials) -> None:
-    """Refuse, with `FitError`, what the random walk cannot render."""
-    import numpy as np
+    """Refuse, with `FitError`, what the random walk cannot render: the loader's own
+    check of a random-walk material (render._loader), on the scene's current values."""
+    from render import SceneError
+    from render._loader import _check_random_walk as check
 
     for m in materials:
-        p = scene.material_params(m.name)
-        sigma_t = np.asarray(p["sigma_a"]) + np.asarray(p["sigma_s"])
-        if not np.all(sigma_t > 0):
-            raise FitError(f"{scene.source}: material {m.name!r}: a random-walk medium needs sigma_a + sigma_s > 0 "
-                           f"in every channel, got {sigma_t.tolist()}")
-    if scene.settings.branching == "tree":
-        raise FitError(f'{scene.source}: branching = "tree" is not available with the random walk; use "random"')
+        try:
+            check(m.name, scene.material_params(m.name), scene.settings, scene.source)
+        except SceneError as e:
+            raise FitError(str(e)) from None
 
 
 def check_solver(solver: str, scenes: Sequence[Scene], materials: Sequence[str]) -> None:
