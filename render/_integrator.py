@@ -231,8 +231,8 @@ def trace_random(scene: Scene, table: _media.MediaTable, paths: Path, seed, pids
         from . import _random_walk
 
         carry = (paths, evs, _random_walk.empty_stats(scene, R))
-        one = jax.vmap(lambda st, ev, ws, pid, b: _random_walk.step(scene, table, st, ev, ws, seed, pid, b, _random_step),
-                       in_axes=(0, 0, 0, 0, None))
+        def one(st, ev, ws, pids, b):  # batched: the walks are compacted (`_random_walk.walk_batch`)
+            return _random_walk.step_batch(scene, table, st, ev, ws, seed, pids, b, _random_step)
 
     def step(carry, b):
         return jax.lax.cond(jnp.any(carry[0].alive), lambda c: one(*c, pids, b), lambda c: c, carry), None

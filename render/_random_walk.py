@@ -49,6 +49,9 @@ current coefficients, so a fixed-key render is a smooth function of sigma_a, sig
 g (Russian roulette uses the frozen weights too). Derivatives: forward mode (`jax.jvp`,
 what the fitter uses). The walk is a `lax.while_loop`, which reverse mode (`jax.grad`)
 cannot differentiate; memory stays bounded by the chunk whatever the path lengths.
+Under Whitted transport a batch's walks are compacted (`walk_batch`): once few of them
+are still running, those few are iterated in a narrower batch, so that the finished
+ones stop costing iterations (the same numbers, path by path).
 """
 
 from __future__ import annotations
@@ -414,11 +417,11 @@ def passes_exclusion(scene: Scene, table, st: Path):
     return diel & (~iface | ((n1 == n2) & jnp.all(e1 == e2)))
 
 
-def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, seed, pid):
-    """Follow one path through the random-walk medium it is in (if any) until it leaves
-    it, ends on a surface inside it, is absorbed (Russian roulette) or reaches the event
-    cap. Returns (path, event, stats); a path not in a random-walk medium is returned as
-    it is."""
+def _walk_fns(scene: Scene, table, med: Media, seed):
+    """The walk of one path as (start, active, body, finish): ``c = start(st, ev, ws, pid)``
+    is the loop's carry, `body` one iteration (a scattering event or a surface event),
+    `active(c)` whether the path still walks, ``finish(c)`` the (path, event, stats) it
+    returns. `walk` runs them per path, `walk_batch` over a batch with compaction."""
     sg = jax.lax.stop_gradient
     cap = scene.settings.walk_events
     K = n_area_samples(scene)
@@ -427,11 +430,11 @@ def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, se
     def in_walk(st):
         return st.alive & current(med, table, st.inside)[1]
 
-    def cond(c):
+    def active(c):
         return in_walk(c[0]) & (c[3] < max_iters)
 
     def body(c):
-        st, ev, ws, k, thr_s, ratios, u_ch = c
+        st, ev, ws, k, thr_s, ratios, u_ch, pid = c
         i, _ = current(med, table, st.inside)
         s_s, s_t, g = med.sigma_s[i], med.sigma_t[i], med.g[i]
         s_sf, s_tf, g_f = med.sigma_s_sampling[i], med.sigma_t_sampling[i], med.g_sampling[i]
@@ -498,16 +501,92 @@ def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, se
         thr_s2 = jnp.where(scatter, thr_s * w_f / q_safe, thr_s * dens_p / m_p)
         ratios2 = jnp.where(scatter, ratios_sc, ratios_p)
         ws2 = WalkStats(events, ws.iters + 1, ws.capped + jnp.where(capped, thr_sc, 0.0), nee2)
-        return st2, ev2, ws2, k + 1, thr_s2, ratios2, u_ch
+        return st2, ev2, ws2, k + 1, thr_s2, ratios2, u_ch, pid
 
-    one = jnp.ones(3, scene.dtype)
-    u_ch = uniform(seed, pid, DIM_WALK + 6 * ws.iters.astype(jnp.uint32), scene.dtype)  # the walk's channel
-    c = (st, ev, ws, jnp.asarray(0, jnp.int32), one, one, u_ch)
-    st, ev, ws = jax.lax.while_loop(cond, body, c)[:3]
-    # a path still inside after max_iters surface events: dropped and counted
-    left = in_walk(st)
-    ws = ws._replace(capped=ws.capped + jnp.where(left, st.thr, 0.0))
-    return st._replace(alive=st.alive & ~left), ev, ws
+    def start(st, ev, ws, pid):
+        one = jnp.ones(3, scene.dtype)
+        u_ch = uniform(seed, pid, DIM_WALK + 6 * ws.iters.astype(jnp.uint32), scene.dtype)  # the walk's channel
+        return (st, ev, ws, jnp.asarray(0, jnp.int32), one, one, u_ch, pid)
+
+    def finish(c):
+        st, ev, ws = c[:3]
+        # a path still inside after max_iters surface events: dropped and counted
+        left = in_walk(st)
+        ws = ws._replace(capped=ws.capped + jnp.where(left, st.thr, 0.0))
+        return st._replace(alive=st.alive & ~left), ev, ws
+
+    return start, active, body, finish
+
+
+def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, seed, pid):
+    """Follow one path through the random-walk medium it is in (if any) until it leaves
+    it, ends on a surface inside it, is absorbed (Russian roulette) or reaches the event
+    cap. Returns (path, event, stats); a path not in a random-walk medium is returned as
+    it is."""
+    start, active, body, finish = _walk_fns(scene, table, med, seed)
+    return finish(jax.lax.while_loop(active, body, start(st, ev, ws, pid)))
+
+
+COMPACT = True
+"""Whether Whitted transport's walks are compacted (`walk_batch`; read when a render is
+traced: benchmarks/random_walk_compaction.py measures both)."""
+COMPACT_FACTOR = 8
+"""`walk_batch` narrows the batch it iterates over by this factor once the walks still
+running fit in the narrower batch (once: every width is one more copy of the walk's
+body to compile)."""
+COMPACT_MIN = 8
+"""... if the narrower batch has at least this many lanes (below it saves nothing)."""
+
+
+def compaction_widths(n: int, factor: int | None = None, least: int | None = None) -> tuple[int, ...]:
+    """The batch widths `walk_batch` iterates at for a batch of n paths: (n, n // factor)
+    if n // factor >= least, else (n,) (static; defaults `COMPACT_FACTOR`, `COMPACT_MIN`)."""
+    factor = COMPACT_FACTOR if factor is None else factor
+    least = COMPACT_MIN if least is None else least
+    return (n, n // factor) if n // factor >= least else (n,)
+
+
+def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, seed, pids, compact: bool = True):
+    """`walk` over a batch of paths (leading axis R), with compaction of finished walks.
+
+    The per-path `walk` under `vmap` is a batched `lax.while_loop`: every lane runs as
+    many iterations as the batch's longest walk (hundreds of events on milk_sphere, where
+    the mean is about 20), computing and discarding the finished lanes' iterations. Here
+    the loop runs at the full width only while more walks are running than fit in a
+    batch `COMPACT_FACTOR` times narrower; then the running walks are gathered into that
+    narrower batch (their carries, unchanged), iterated there until every walk has
+    ended, and scattered back (`compaction_widths`). Every path gets exactly the
+    iterations, and so the numbers, of `walk` (the same random numbers: they are indexed
+    by path and iteration): only the discarded work of finished lanes is skipped.
+    `compact=False` is the plain batched while_loop. Forward-mode derivatives pass (the
+    gathers' indices depend on the primal paths only)."""
+    start, active, body, finish = _walk_fns(scene, table, med, seed)
+    vstart, vactive, vbody, vfinish = (jax.vmap(f) for f in (start, active, body, finish))
+
+    def masked(c):
+        on = vactive(c)
+        new = vbody(c)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(on.reshape(on.shape + (1,) * (a.ndim - 1)), a, b), new, c)
+
+    c = vstart(st, ev, ws, pids)
+    R = pids.shape[0]
+    widths = compaction_widths(R) if compact else (R,)
+    c = _narrowing_loop(c, vactive, masked, widths)
+    return vfinish(c)
+
+
+def _narrowing_loop(c, vactive, masked, widths):
+    """Iterate `masked` on the carry batch c (leading axis widths[0]) while more lanes are
+    active than the next width holds; then on those lanes gathered into the next width."""
+    n_next = widths[1] if len(widths) > 1 else 0
+    c = jax.lax.while_loop(lambda c: jnp.sum(vactive(c)) > n_next, masked, c)
+    if len(widths) == 1:
+        return c
+    on = vactive(c)
+    idx = jnp.argsort(~on, stable=True)[:n_next]  # the active lanes first
+    sub = jax.tree_util.tree_map(lambda a: a[idx], c)
+    sub = _narrowing_loop(sub, vactive, masked, widths[1:])
+    return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b), c, sub)
 
 
 def step(scene: Scene, table, st: Path, ev: Event, ws: WalkStats, seed, pid, b, random_step):
@@ -520,3 +599,19 @@ def step(scene: Scene, table, st: Path, ev: Event, ws: WalkStats, seed, pid, b, 
     if area_nee(scene):
         nxt, ws = exclusion(scene, table, st, nxt, ws)
     return nxt, ev, ws
+
+
+def step_batch(scene: Scene, table, st: Path, ev: Event, ws: WalkStats, seed, pids, b, random_step,
+               compact: bool | None = None):
+    """`step` over a batch of paths (leading axis R): the walks with compaction
+    (`walk_batch`), then `random_step` and the exclusion per path."""
+    compact = COMPACT if compact is None else compact
+    st, ev, ws = walk_batch(scene, table, media(scene), st, ev, ws, seed, pids, compact)
+
+    def rest(st, ev, ws, pid):
+        nxt, ev = random_step(scene, table, st, ev, seed, pid, b)
+        if area_nee(scene):
+            nxt, ws = exclusion(scene, table, st, nxt, ws)
+        return nxt, ev, ws
+
+    return jax.vmap(rest)(st, ev, ws, pids)
