@@ -12,6 +12,26 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 
 
+def _session_compilation_cache():
+    """One persistent compilation cache for the test processes of this checkout
+    (`.jax_test_cache/`, or $GLASSMILK_TEST_CACHE_DIR; "off" turns it off): a program that
+    two test modules, the two workers of the default run, or the default and the slow run
+    compile alike is compiled once. Entries are keyed by the program's hash and flags, so a
+    changed source compiles afresh; writes are atomic (glassmilk.common). Programs that
+    compile in under 0.5 s are not stored."""
+    path = os.environ.get("GLASSMILK_TEST_CACHE_DIR") or os.path.join(os.path.dirname(os.path.dirname(
+        os.path.abspath(__file__))), ".jax_test_cache")
+    if path == "off":
+        return
+    from glassmilk.common import _enable_cache
+
+    _enable_cache(path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+_session_compilation_cache()
+
+
 @pytest.fixture
 def getkey():
     """A function returning a fresh PRNG key on every call, the same sequence in every test."""
