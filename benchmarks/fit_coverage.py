@@ -48,7 +48,7 @@ def coverage_run(n_seeds: int, size: int, spp: int, sss: int, target_spp: int, t
     p = dipole.preset(preset)
     truth = np.concatenate([p.sigma_a, p.sigma_s])
     tscene = scene.with_settings(spp=target_spp, sss_samples=target_sss).with_material("milk", sigma_a=p.sigma_a, sigma_s=p.sigma_s)
-    z_new, z_old, rows = [], [], []
+    z_new, z_old, z_prev, rows = [], [], [], []
     for s in range(first_seed, first_seed + n_seeds):
         t0 = time.perf_counter()
         target = np.asarray(render.render(tscene, jax.random.key(s)))
@@ -57,19 +57,50 @@ def coverage_run(n_seeds: int, size: int, spp: int, sss: int, target_spp: int, t
         m = res.materials["milk"]
         val = np.concatenate([m.sigma_a, m.sigma_s])
         err = np.concatenate([m.sigma_a_err, m.sigma_s_err])
-        # fixed-key errors, propagated like the reported ones (log-parameters -> 1/mm)
         idx = {n: i for i, n in enumerate(res.param_names)}
         order = [idx[f"log_sigma_{k}[milk][{c}]"] for k in "as" for c in "RGB"]
-        old = val * np.sqrt(np.diag(res.budget.fixed_key_cov)[order])
-        z_new.append((val - truth) / err)
-        z_old.append((val - truth) / old)
         b = res.budget
-        rows.append(dict(seed=s, time_s=time.perf_counter() - t0, steps=res.num_steps, z=z_new[-1].tolist(),
-                         z_fixed_key=z_old[-1].tolist(), render=b.render, target=b.target, model=b.model))
+        # the fixed-key fit's own value (before the decorrelated steps) with its sandwich
+        # errors and with the fixed-key formula (log-parameters -> 1/mm)
+        val0 = np.exp(b.fixed_key_value[order]) if b.fixed_key_value is not None else val
+        prev = val0 * np.sqrt(np.diag(b.fixed_key_sandwich_cov if b.fixed_key_sandwich_cov is not None
+                                      else res.covariance)[order])
+        old = val0 * np.sqrt(np.diag(b.fixed_key_cov)[order])
+        z_new.append((val - truth) / err)
+        z_prev.append((val0 - truth) / prev)
+        z_old.append((val0 - truth) / old)
+        rows.append(dict(seed=s, time_s=time.perf_counter() - t0, steps=res.num_steps, value=val.tolist(),
+                         err=err.tolist(), fixed_key_value=val0.tolist(), fixed_key_err=prev.tolist(),
+                         fixed_key_formula_err=old.tolist(),
+                         truth=truth.tolist(), z=z_new[-1].tolist(), z_fixed_key_sandwich=z_prev[-1].tolist(),
+                         z_fixed_key=z_old[-1].tolist(), decorrelated=[list(t) for t in b.decorrelated],
+                         render=b.render, target=b.target, model=b.model))
         if log:
             log(f"seed {s}: {res.num_steps} steps, {rows[-1]['time_s']:.0f} s, z {np.round(z_new[-1], 2)}, "
-                f"fixed-key z {np.round(z_old[-1], 2)}")
-    return np.array(z_new), np.array(z_old), rows
+                f"fixed-key value z {np.round(z_prev[-1], 2)}, decorrelated rounds (loss, step in SE) "
+                f"{[(round(a, 5), round(c, 2)) for a, c in b.decorrelated]}")
+    return np.array(z_new), np.array(z_old), rows, np.array(z_prev)
+
+
+def z_scores(rows) -> dict:
+    """z-scores (seeds, 6) of the three estimates, in log-parameters (the covariance's own
+    space: (log fitted - log true) / SE(log)) and in 1/mm by the delta method
+    ((fitted - true) / (fitted SE(log)), what the summary prints)."""
+    import numpy as np
+
+    tr = np.array(rows[0]["truth"])
+    out = {"log": {}, "linear": {}}
+    for k, vkey, ekey in (("reported", "value", "err"), ("fixed_key", "fixed_key_value", "fixed_key_err"),
+                          ("formula", "fixed_key_value", "fixed_key_formula_err")):
+        v = np.array([r[vkey] for r in rows])
+        if ekey in rows[0]:
+            e = np.array([r[ekey] for r in rows])
+        else:  # a run from before fixed_key_formula_err was recorded: from its z
+            e = (v - tr) / np.array([r["z_fixed_key"] for r in rows])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out["linear"][k] = (v - tr) / e
+            out["log"][k] = np.log(v / tr) / (e / v)
+    return out
 
 
 def rates(z):
@@ -98,25 +129,55 @@ def main() -> None:
     p.add_argument("--target-spp", type=int, default=16)
     p.add_argument("--target-sss", type=int, default=32)
     p.add_argument("--jacobian-keys", type=int, default=4)
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--out", default="fit_coverage", help="name of the .md / .json written under benchmarks/out")
+    p.add_argument("--from-json", help="print the tables of a earlier run's .json instead of running")
     args = p.parse_args()
     if args.quick:
         args.seeds = 3
     t0 = time.perf_counter()
-    zn, zo, rows = coverage_run(args.seeds, args.size, args.spp, args.sss, args.target_spp, args.target_sss, args.jacobian_keys,
-                                log=lambda s: print(s, file=sys.stderr, flush=True))
+    if args.from_json:
+        import json
+
+        with open(args.from_json) as f:
+            rows = json.load(f)
+        args.seeds = len(rows)
+    else:
+        rows = coverage_run(args.seeds, args.size, args.spp, args.sss, args.target_spp, args.target_sss,
+                            args.jacobian_keys, first_seed=args.first_seed,
+                            log=lambda s: print(s, file=sys.stderr, flush=True))[2]
+    zs = z_scores(rows)
     table = []
-    for name, z in ((f"reported (Jacobians at {args.jacobian_keys} more keys, sandwich)", zn),
-                    ("fixed-key Gauss-Newton s^2 (J^T J)^-1", zo)):
-        (r1, e1), (r2, e2) = rates(z)[0]
-        n = rates(z)[1]
-        n_inf = int(np.sum(~np.isfinite(np.abs(z)) | (z == 0)))
-        table.append([name, n, n_inf, f"{100 * r1:.0f} +- {100 * e1:.0f}%", f"{100 * r2:.0f} +- {100 * e2:.0f}%"])
+    names = {"reported": f"reported (root of the equation decorrelated over {args.jacobian_keys + 1} keys, sandwich)",
+             "fixed_key": f"fixed-key minimum, sandwich at {args.jacobian_keys + 1} keys (the previous estimate)",
+             "formula": "fixed-key minimum, Gauss-Newton s^2 (J_0^T J_0)^-1"}
+    for space in ("log", "linear"):
+        for k, name in names.items():
+            z = zs[space][k]
+            ((r1, e1), (r2, e2)), n = rates(z)
+            n_inf = int(np.sum(~np.isfinite(np.abs(z)) | (z == 0)))
+            table.append([name, space, n, n_inf, f"{100 * r1:.0f} +- {100 * e1:.0f}%", f"{100 * r2:.0f} +- {100 * e2:.0f}%"])
+    ln, lp = zs["log"]["reported"], zs["log"]["fixed_key"]
+    # per coefficient: the mean relative error (fitted / true - 1) and the mean z over the seeds
+    coef = [f"sigma_{k} {c}" for k in "as" for c in "RGB"]
+    v = np.array([r["value"] for r in rows])
+    v0 = np.array([r["fixed_key_value"] for r in rows])
+    tr = np.array(rows[0]["truth"])
+    n = len(rows)
+    bias = []
+    for j, c in enumerate(coef):
+        e, e0 = v[:, j] / tr[j] - 1, v0[:, j] / tr[j] - 1
+        bias.append([c, f"{100 * e0.mean():+.1f} +- {100 * e0.std(ddof=1) / np.sqrt(n):.1f}%",
+                     f"{np.mean(lp[:, j]):+.2f}", f"{100 * e.mean():+.1f} +- {100 * e.std(ddof=1) / np.sqrt(n):.1f}%",
+                     f"{np.mean(ln[:, j]):+.2f}"])
     text = (f"milk_sphere, skim milk, {args.size}x{args.size} px, fit {args.spp} spp x {args.sss} sss, target "
             f"{args.target_spp} spp x {args.target_sss} sss, {args.seeds} seeds, {time.perf_counter() - t0:.0f} s; {C.machine_line()}\n\n"
-            + C.table(["standard errors", "coefficients", "undetermined", "|z| < 1 (68%)", "|z| < 2 (95%)"], table) + "\n")
+            + C.table(["standard errors", "z in", "coefficients", "undetermined", "|z| < 1 (68%)", "|z| < 2 (95%)"], table) + "\n\n"
+            + C.table(["coefficient", "fixed-key minimum: mean error", "mean z (log)", "reported: mean error", "mean z (log)"], bias) + "\n")
     print(text)
-    C.write_text("fit_coverage.md", text)
-    C.write_json("fit_coverage.json", rows)
+    C.write_text(f"{args.out}.md", text)
+    if not args.from_json:
+        C.write_json(f"{args.out}.json", rows)
 
 
 if __name__ == "__main__":

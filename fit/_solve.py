@@ -517,8 +517,11 @@ def fit_materials(
     # not fitted exactly (a background pixel that the model reproduces whatever the
     # parameters adds no degree of freedom to the residual variance)
     informative = used & (np.any(jac != 0, axis=1) | (res != 0))
-    cov, budget = estimate_uncertainty(y, args, res, jac, informative, s_masks, keys=jacobian_keys,
-                                       target_noise=target_noise)
+    y_fit = y
+    y, cov, budget = estimate_uncertainty(y, args, res, jac, informative, s_masks, keys=jacobian_keys,
+                                          target_noise=target_noise, rounds=None if loss == "l2" else 0)
+    if y is not y_fit:  # moved to the root of the decorrelated estimating equation (fit._uncertainty)
+        imgs = _images(y, args)
     se = np.sqrt(np.maximum(np.diag(cov), 0))
     pnames = nz.param_names(names) if nz is not None else param_names(names, len(tgts) if fit_exposure else 0)
     idx = {n: i for i, n in enumerate(pnames)}

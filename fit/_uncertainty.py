@@ -23,10 +23,29 @@ the standard errors come out too small.
 - model error: what remains of the mean squared residual, mean(r_0^2) - var_e - var_t;
 
 and the covariance as a sandwich, H^-1 Jbar^T diag(v) Jbar H^-1 with
-v = var_e + var_t + var_m (model error counted as if it were noise). It also reports the
-spread of one-step refits over the keys, theta_k = theta - (J_k^T J_k)^-1 J_k^T r_k (the
-solution a fit at key k would reach, to first order), whose covariance estimates the
-part of the error due to the fit's render noise directly.
+v = var_e / (K + 1) + var_t + var_m (model error counted as if it were noise).
+
+The estimate it reports is not the fixed-key minimiser itself. The fixed-key loss has
+E|r_0(theta)|^2 = |f(theta) - t|^2 + sum_i Var f_0,i(theta): the render's own variance
+depends on theta, so the minimiser is pulled towards coefficients whose render is less
+noisy (a bias, not noise; at 16 spp x 32 sss on milk_sphere it put blue's sigma_a about
+2 standard errors low in nearly every seed). With the K + 1 keys the estimating
+equation is decorrelated: the gradient g = mean over ordered pairs k != l of
+J_k^T r_l has E[g] = J^T (f - t) exactly (the keys are independent, so the Jacobian's
+noise and the residual's do not correlate), and the loss mean_{k != l} r_k . r_l / 2 is
+unbiased for |f - t|^2 / 2 plus a constant. `estimate` takes Gauss-Newton steps
+theta <- theta - H^-1 g from the fixed-key solution, re-evaluating the K + 1 keys after
+a step larger than `step_tol` standard errors (at most `rounds` evaluations; a step
+that does not lower the decorrelated loss is not taken). The root averages the render
+over K + 1 keys, hence var_e / (K + 1) in the sandwich; the noise of Jbar in the meat
+stands in for the Jacobian-noise x residual-noise terms of g. The fixed-key value and
+its own errors (render noise at full variance) stay in the budget
+(`fixed_key_value`, `fixed_key_sandwich_cov`) for comparison.
+
+It also reports the spread of one-step refits over the keys,
+theta_k = theta - (J_k^T J_k)^-1 J_k^T r_k (the solution a fit at key k would reach, to
+first order), whose covariance estimates the part of the error due to one render's
+noise directly.
 """
 
 from __future__ import annotations
@@ -35,7 +54,9 @@ import dataclasses
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from ._lm import residuals_and_jacobian
 from ._residuals import FitArgs
@@ -55,7 +76,11 @@ class ErrorBudget:
     "given" or "estimated". `keys`: how many keys besides the fit's evaluated the
     Jacobian (0: the fixed-key formula, noise of the fit's render ignored).
     `spread_cov`: covariance of the one-step refits over those keys (log-parameters);
-    `fixed_key_cov`: s^2 (J_0^T J_0)^-1, the formula that ignores the render's noise."""
+    `fixed_key_cov`: s^2 (J_0^T J_0)^-1, the formula that ignores the render's noise.
+    `fixed_key_value`: the fixed-key fit's log-parameters (flat, `ravel_pytree` order)
+    before the decorrelated steps, `fixed_key_sandwich_cov` their sandwich covariance;
+    `decorrelated`: per evaluation (decorrelated loss, largest step in standard errors;
+    nan: not taken); empty when the fixed-key value is reported."""
 
     keys: int
     render: float
@@ -65,6 +90,9 @@ class ErrorBudget:
     spread_cov: np.ndarray
     fixed_key_cov: np.ndarray
     warnings: tuple[str, ...] = ()
+    fixed_key_value: np.ndarray | None = None
+    fixed_key_sandwich_cov: np.ndarray | None = None
+    decorrelated: tuple[tuple[float, float], ...] = ()
 
     def fractions(self) -> tuple[float, float, float]:
         tot = self.render + self.target + self.model
@@ -81,12 +109,20 @@ class ErrorBudget:
                f"target noise {self.target:.3g} ({100 * ft:.0f}%, {self.target_source}), model error "
                f"{self.model:.3g} ({100 * fm:.0f}%); standard errors from {self.keys + 1} keys (Jacobian noise removed, "
                f"sandwich with all three)"]
+        if self.decorrelated:
+            steps = ", ".join(f"{z:.2g}" for _, z in self.decorrelated)
+            out.append(f"estimate: root of the fit's equation decorrelated over the {self.keys + 1} keys (the "
+                       f"fixed-key minimum is biased by the render's own variance); steps in standard errors: {steps}")
         return out + [f"warning: {w}" for w in self.warnings]
 
     def as_dict(self) -> dict:
         return {"keys": self.keys, "render": self.render, "target": self.target, "model": self.model,
                 "target_source": self.target_source, "spread_cov": self.spread_cov.tolist(),
-                "fixed_key_cov": self.fixed_key_cov.tolist(), "warnings": list(self.warnings)}
+                "fixed_key_cov": self.fixed_key_cov.tolist(), "warnings": list(self.warnings),
+                "fixed_key_value": None if self.fixed_key_value is None else self.fixed_key_value.tolist(),
+                "fixed_key_sandwich_cov": None if self.fixed_key_sandwich_cov is None
+                else self.fixed_key_sandwich_cov.tolist(),
+                "decorrelated": [list(t) for t in self.decorrelated]}
 
 
 def fixed_key_covariance(r: np.ndarray, J: np.ndarray, n_used: int) -> np.ndarray:
@@ -127,33 +163,52 @@ def _white_variance(rbar: np.ndarray, shapes, masks, used: np.ndarray) -> tuple[
     return (tot / n if n else 0.0), n
 
 
-def estimate(value, args: FitArgs, r0: np.ndarray, J0: np.ndarray, used: np.ndarray, masks, *, keys: int,
-             target_noise: float | None) -> tuple[np.ndarray, ErrorBudget]:
-    """(covariance of the log-parameters, ErrorBudget) at the solution `value`.
-    `used`: the informative residuals (bool, N)."""
-    N, P = J0.shape
-    n_used = int(used.sum())
-    fixed = fixed_key_covariance(r0, J0, n_used)
-    if keys == 0:
-        return fixed, ErrorBudget(0, float("nan"), float("nan"), float("nan"), "", np.zeros((P, P)), fixed)
+def _evaluate(value, args: FitArgs, keys: int, r0=None, J0=None) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals (K + 1, N) and Jacobians (K + 1, N, P) at `value`: the fit's key (or the
+    given r0, J0) and `keys` other keys."""
+    if r0 is None:
+        r, J = residuals_and_jacobian(value, args)
+        r0, J0 = np.asarray(r, np.float64), np.asarray(J, np.float64)
     Rs, Js = [r0], [J0]
     for k in range(keys):
         a = eqx.tree_at(lambda x: x.keys, args, _other_keys(args.keys, k))
         r, J = residuals_and_jacobian(value, a)
         Rs.append(np.asarray(r, np.float64))
         Js.append(np.asarray(J, np.float64))
-    R, Jk = np.stack(Rs), np.stack(Js)
-    K1 = keys + 1
-    var_e = np.var(R, axis=0, ddof=1) * used
-    Jbar = Jk.mean(axis=0)
-    dJ = (Jk - Jbar) * used[None, :, None]
-    C = np.einsum("kip,kiq->pq", dJ, dJ) / (K1 - 1)
-    Jb = Jbar * used[:, None]
-    H = Jb.T @ Jb - C / K1
-    Hinv, null = _psd_inverse(H)
+    return np.stack(Rs), np.stack(Js)
 
+
+@dataclasses.dataclass
+class _Moments:
+    var_e: np.ndarray  # render variance per residual (sample variance over the keys)
+    Jb: np.ndarray  # mean Jacobian, masked
+    H: np.ndarray  # Jb^T Jb less the Jacobian noise
+    g: np.ndarray  # decorrelated gradient: mean over pairs k != l of J_k^T r_l
+    loss: float  # decorrelated loss: mean over pairs k != l of r_k . r_l / 2
+
+
+def _moments(R: np.ndarray, Jk: np.ndarray, used: np.ndarray) -> _Moments:
+    K1 = R.shape[0]
+    Ru = R * used
+    Ju = Jk * used[None, :, None]
+    var_e = np.var(R, axis=0, ddof=1) * used
+    Jb = Ju.mean(axis=0)
+    dJ = Ju - Jb
+    C = np.einsum("kip,kiq->pq", dJ, dJ) / (K1 - 1)
+    H = Jb.T @ Jb - C / K1
+    rs = Ru.sum(axis=0)
+    pairs = K1 * (K1 - 1)
+    g = (K1 * Jb.T @ rs - np.einsum("kip,ki->p", Ju, Ru)) / pairs
+    loss = 0.5 * (float(rs @ rs) - float(np.sum(Ru * Ru))) / pairs
+    return _Moments(var_e, Jb, H, g, loss)
+
+
+def _sandwich(m: _Moments, Hinv, null, R, used, masks, shapes, n_used, P, target_noise, render_scale):
+    """(covariance, render_var, target_var, model_var, source) with the render's noise
+    entering the estimate at `render_scale` x its variance per render."""
+    K1 = R.shape[0]
+    var_e = m.var_e
     render_var = float(var_e.sum() / max(n_used, 1))
-    shapes = [t.shape[:2] for t in args.targets]
     if target_noise is not None:
         target_var = float(target_noise) ** 2
         v_t = np.where(used, target_var, 0.0)
@@ -164,15 +219,89 @@ def estimate(value, args: FitArgs, r0: np.ndarray, J0: np.ndarray, used: np.ndar
         target_var = max(white - render_var / K1, 0.0)
         v_t = var_e * (target_var / render_var) if render_var > 0 else np.where(used, target_var, 0.0)
         source = "estimated from the residual's pixel-to-pixel noise"
-    total = float((r0 * used) @ (r0 * used)) / max(n_used - P, 1)
+    r0 = R[0] * used
+    total = float(r0 @ r0) / max(n_used - P, 1)
     model_var = max(total - render_var - target_var, 0.0)
-    v = var_e + v_t + np.where(used, model_var, 0.0)
-    meat = Jb.T @ (v[:, None] * Jb)
+    v = render_scale * var_e + v_t + np.where(used, model_var, 0.0)
+    meat = m.Jb.T @ (v[:, None] * m.Jb)
     cov = Hinv @ meat @ Hinv
     if null.shape[1]:
         # a parameter with a component along an undetermined direction has infinite variance
         touched = np.nonzero(np.any(np.abs(null) > 1e-3, axis=1))[0]
         cov[touched, touched] = np.inf
+    return cov, render_var, target_var, model_var, source
+
+
+ROUNDS = 4
+"""Evaluations at the K + 1 keys spent on the decorrelated steps, at most (the first is
+the one at the fixed-key solution that the standard errors need anyway)."""
+
+MAX_LOG_STEP = 0.5
+"""The largest move of one decorrelated Gauss-Newton step, in any log-parameter."""
+
+
+def estimate(value, args: FitArgs, r0: np.ndarray, J0: np.ndarray, used: np.ndarray, masks, *, keys: int,
+             target_noise: float | None, rounds: int | None = None, step_tol: float = 0.2):
+    """(value, covariance of the log-parameters, ErrorBudget) at the solution `value` of
+    the fixed-key fit. `used`: the informative residuals (bool, N).
+
+    With `keys` > 0 the value returned is the root of the decorrelated estimating
+    equation over the fit's key and the `keys` others (module docstring), reached by
+    Gauss-Newton steps from `value`, each from the residuals and Jacobians at all keys:
+    at most `rounds` (default `ROUNDS`) evaluations at `keys` + 1 keys (the first at `value`, whose fit-key
+    residual and Jacobian are r0, J0); the last step, once below `step_tol` standard
+    errors in every coordinate or when the rounds are spent, is taken without another
+    evaluation. `rounds` = 0 keeps the fixed-key value (the old estimator)."""
+    N, P = J0.shape
+    rounds = ROUNDS if rounds is None else rounds
+    n_used = int(used.sum())
+    fixed = fixed_key_covariance(r0, J0, n_used)
+    flat0, unravel = ravel_pytree(value)
+    flat0 = np.asarray(flat0, np.float64)
+    if keys == 0:
+        return value, fixed, ErrorBudget(0, float("nan"), float("nan"), float("nan"), "", np.zeros((P, P)), fixed)
+    shapes = [t.shape[:2] for t in args.targets]
+    K1 = keys + 1
+    dtype = np.asarray(ravel_pytree(value)[0]).dtype
+
+    def as_tree(flat):
+        return unravel(jnp.asarray(flat, dtype))
+
+    R, Jk = _evaluate(value, args, keys, r0, J0)
+    m = _moments(R, Jk, used)
+    Hinv, null = _psd_inverse(m.H)
+    # the fixed-key fit's own standard errors: its render noise enters at full variance
+    cov0 = _sandwich(m, Hinv, null, R, used, masks, shapes, n_used, P, target_noise, 1.0)[0]
+    flat, trail = flat0, []
+    cov, render_var, target_var, model_var, source = _sandwich(m, Hinv, null, R, used, masks, shapes, n_used, P,
+                                                               target_noise, 1.0 / K1 if rounds else 1.0)
+    while rounds > 0:
+        d = -(Hinv @ m.g)
+        if not np.all(np.isfinite(d)):
+            trail.append((m.loss, float("nan")))
+            break
+        big = float(np.max(np.abs(d)))
+        if big > MAX_LOG_STEP:
+            d = d * (MAX_LOG_STEP / big)
+        se = np.sqrt(np.maximum(np.diag(cov), 0))
+        ok = np.isfinite(se) & (se > 0)
+        z = float(np.max(np.where(ok, np.abs(d) / np.where(ok, se, 1), 0)))
+        trail.append((m.loss, z))
+        if z <= step_tol or len(trail) >= rounds:
+            flat = flat + d  # small, or no rounds left: taken on the local model
+            break
+        R_new, Jk_new = _evaluate(as_tree(flat + d), args, keys)
+        m_new = _moments(R_new, Jk_new, used)
+        if not m_new.loss < m.loss:
+            trail.append((m_new.loss, float("nan")))  # the step did not reduce the decorrelated loss: not taken
+            break
+        flat, R, Jk, m = flat + d, R_new, Jk_new, m_new
+        Hinv, null = _psd_inverse(m.H)
+        cov, render_var, target_var, model_var, source = _sandwich(m, Hinv, null, R, used, masks, shapes, n_used, P,
+                                                                   target_noise, 1.0 / K1)
+
+    if flat is flat0:
+        cov = cov0  # no step taken: the fixed-key value, whose render noise enters at full variance
 
     # one-step refits at the other keys
     theta = []
@@ -187,5 +316,6 @@ def estimate(value, args: FitArgs, r0: np.ndarray, J0: np.ndarray, used: np.ndar
         warnings.append(f"the fit's own render noise ({100 * np.sqrt(render_var):.2g}% of the mean per residual) is "
                         f"comparable to the target's ({100 * np.sqrt(target_var):.2g}%): the fit chases its own noise; "
                         f"raise spp / sss_samples (the standard errors include it)")
-    budget = ErrorBudget(keys, render_var, target_var, model_var, source, spread, fixed, tuple(warnings))
-    return cov, budget
+    budget = ErrorBudget(keys, render_var, target_var, model_var, source, spread, fixed, tuple(warnings),
+                         fixed_key_value=flat0, fixed_key_sandwich_cov=cov0, decorrelated=tuple(trail))
+    return (value if flat is flat0 else as_tree(flat)), cov, budget
