@@ -38,7 +38,9 @@ theta <- theta - H^-1 g from the fixed-key solution, re-evaluating the K + 1 key
 a step larger than `step_tol` standard errors (at most `rounds` evaluations; a step
 that does not lower the decorrelated loss is not taken). The root averages the render
 over K + 1 keys, hence var_e / (K + 1) in the sandwich; the noise of Jbar in the meat
-stands in for the Jacobian-noise x residual-noise terms of g. The fixed-key value and
+stands in for the Jacobian-noise x residual-noise terms of g. A target rendered with
+the fit's own key shares its noise (the residual there is far below the other keys'):
+then the fixed-key minimum is kept (`ErrorBudget.shared_key`). The fixed-key value and
 its own errors (render noise at full variance) stay in the budget
 (`fixed_key_value`, `fixed_key_sandwich_cov`) for comparison.
 
@@ -80,7 +82,9 @@ class ErrorBudget:
     `fixed_key_value`: the fixed-key fit's log-parameters (flat, `ravel_pytree` order)
     before the decorrelated steps, `fixed_key_sandwich_cov` their sandwich covariance;
     `decorrelated`: per evaluation (decorrelated loss, largest step in standard errors;
-    nan: not taken); empty when the fixed-key value is reported."""
+    nan: not taken); empty when the fixed-key value is reported. `shared_key`: the
+    target shares the noise of the fit's key (its residual there is below
+    `SHARED_KEY_RATIO` of the others'), so the fixed-key minimum is kept."""
 
     keys: int
     render: float
@@ -93,6 +97,7 @@ class ErrorBudget:
     fixed_key_value: np.ndarray | None = None
     fixed_key_sandwich_cov: np.ndarray | None = None
     decorrelated: tuple[tuple[float, float], ...] = ()
+    shared_key: bool = False
 
     def fractions(self) -> tuple[float, float, float]:
         tot = self.render + self.target + self.model
@@ -113,6 +118,9 @@ class ErrorBudget:
             steps = ", ".join(f"{z:.2g}" for _, z in self.decorrelated)
             out.append(f"estimate: root of the fit's equation decorrelated over the {self.keys + 1} keys (the "
                        f"fixed-key minimum is biased by the render's own variance); steps in standard errors: {steps}")
+        elif self.shared_key:
+            out.append("estimate: the fixed-key minimum (the target shares the noise of the fit's key: its residual "
+                       "there is far below the other keys')")
         return out + [f"warning: {w}" for w in self.warnings]
 
     def as_dict(self) -> dict:
@@ -122,7 +130,7 @@ class ErrorBudget:
                 "fixed_key_value": None if self.fixed_key_value is None else self.fixed_key_value.tolist(),
                 "fixed_key_sandwich_cov": None if self.fixed_key_sandwich_cov is None
                 else self.fixed_key_sandwich_cov.tolist(),
-                "decorrelated": [list(t) for t in self.decorrelated]}
+                "decorrelated": [list(t) for t in self.decorrelated], "shared_key": self.shared_key}
 
 
 def fixed_key_covariance(r: np.ndarray, J: np.ndarray, n_used: int) -> np.ndarray:
@@ -236,6 +244,11 @@ ROUNDS = 4
 """Evaluations at the K + 1 keys spent on the decorrelated steps, at most (the first is
 the one at the fixed-key solution that the standard errors need anyway)."""
 
+SHARED_KEY_RATIO = 0.5
+"""The target is taken to share the noise of the fit's key when the mean squared
+residual at that key is below this fraction of the other keys' (for an independent
+target the two differ by the few degrees of freedom fitted)."""
+
 MAX_LOG_STEP = 0.5
 """The largest move of one decorrelated Gauss-Newton step, in any log-parameter."""
 
@@ -272,6 +285,13 @@ def estimate(value, args: FitArgs, r0: np.ndarray, J0: np.ndarray, used: np.ndar
     Hinv, null = _psd_inverse(m.H)
     # the fixed-key fit's own standard errors: its render noise enters at full variance
     cov0 = _sandwich(m, Hinv, null, R, used, masks, shapes, n_used, P, target_noise, 1.0)[0]
+    # a target that shares the noise of the fit's key (rendered with it: an inverse crime
+    # with common random numbers) fits that key far better than any other; the
+    # decorrelation assumes the target independent of every key, so keep the fixed-key minimum
+    r2 = np.mean((R * used) ** 2, axis=1)
+    shared = bool(r2[0] < SHARED_KEY_RATIO * np.mean(r2[1:]))
+    if shared:
+        rounds = 0
     flat, trail = flat0, []
     cov, render_var, target_var, model_var, source = _sandwich(m, Hinv, null, R, used, masks, shapes, n_used, P,
                                                                target_noise, 1.0 / K1 if rounds else 1.0)
@@ -317,5 +337,6 @@ def estimate(value, args: FitArgs, r0: np.ndarray, J0: np.ndarray, used: np.ndar
                         f"comparable to the target's ({100 * np.sqrt(target_var):.2g}%): the fit chases its own noise; "
                         f"raise spp / sss_samples (the standard errors include it)")
     budget = ErrorBudget(keys, render_var, target_var, model_var, source, spread, fixed, tuple(warnings),
-                         fixed_key_value=flat0, fixed_key_sandwich_cov=cov0, decorrelated=tuple(trail))
+                         fixed_key_value=flat0, fixed_key_sandwich_cov=cov0, decorrelated=tuple(trail),
+                         shared_key=shared)
     return (value if flat is flat0 else as_tree(flat)), cov, budget
