@@ -6,17 +6,22 @@ the fit at --spp spp x --sss BSSRDF samples x 1 light sample (float32), the targ
 rendered the ordinary way at --target-spp x --target-sss with seed s, the fit with key
 1000 + s, starting from the scene's whole milk (sigma_s 3.6x too large). For each seed
 all six coefficients count (those whose standard error is infinite, i.e. reported as
-undetermined, are counted apart): z = (fitted - true) / standard error. Compared: the standard errors
-`fit_materials` reports (Jacobians at `--jacobian-keys` other keys, Jacobian noise
-removed, sandwich with render, target and model error) and the fixed-key Gauss-Newton
-formula s^2 (J_0^T J_0)^-1 (`FitResult.budget.fixed_key_cov`). A Gaussian estimate
-with honest errors has 68.3% within 1 and 95.4% within 2; the binomial error of an
-observed rate p over n coefficients is sqrt(p (1 - p) / n) (coefficients of one fit are
-correlated, so the true spread is somewhat larger).
+undetermined, are counted apart). Compared: the estimate `fit_materials` reports (the
+root of the fit's equation decorrelated over the fit's key and `--jacobian-keys` others,
+with its sandwich errors, `fit._uncertainty`), and the fixed-key minimum it starts from
+(the previous estimate) with its own sandwich errors and with the fixed-key Gauss-Newton
+formula s^2 (J_0^T J_0)^-1 (`FitResult.budget`). z is taken in log-parameters, the
+covariance's own space, (log fitted - log true) / SE(log), and in 1/mm by the delta
+method, (fitted - true) / (fitted SE(log)). A Gaussian estimate with honest errors has
+68.3% within 1 and 95.4% within 2; the binomial error of an observed rate p over n
+coefficients is sqrt(p (1 - p) / n) (coefficients of one fit are correlated, so the
+true spread is somewhat larger). A second table gives per coefficient the mean
+relative error and the mean z of both estimates.
 
     python benchmarks/fit_coverage.py                  # 24 seeds, 16x16, fit and target 16 spp x 32 sss
     python benchmarks/fit_coverage.py --seeds 40 --size 24
     python benchmarks/fit_coverage.py --quick          # 3 seeds
+    python benchmarks/fit_coverage.py --from-json benchmarks/out/fit_coverage.json   # the tables again
 
 Prints the table, writes benchmarks/out/fit_coverage.md and .json.
 """
