@@ -39,7 +39,8 @@ a step larger than `step_tol` standard errors (at most `rounds` evaluations; a s
 that does not lower the decorrelated loss is not taken). The root averages the render
 over K + 1 keys, hence var_e / (K + 1) in the sandwich; the noise of Jbar in the meat
 stands in for the Jacobian-noise x residual-noise terms of g. A target rendered with
-the fit's own key shares its noise (the residual there is far below the other keys'):
+the fit's own key shares its noise (the median squared residual there is below a tenth
+of the other keys'):
 then the fixed-key minimum is kept (`ErrorBudget.shared_key`). The fixed-key value and
 its own errors (render noise at full variance) stay in the budget
 (`fixed_key_value`, `fixed_key_sandwich_cov`) for comparison.
@@ -84,7 +85,7 @@ class ErrorBudget:
     `decorrelated`: per evaluation (decorrelated loss, largest step in standard errors;
     nan: not taken); empty when the fixed-key value is reported. `shared_key`: the
     target shares the noise of the fit's key (its residual there is below
-    `SHARED_KEY_RATIO` of the others'), so the fixed-key minimum is kept."""
+    `SHARED_KEY_RATIO` of the others', medians), so the fixed-key minimum is kept."""
 
     keys: int
     render: float
@@ -244,10 +245,11 @@ ROUNDS = 4
 """Evaluations at the K + 1 keys spent on the decorrelated steps, at most (the first is
 the one at the fixed-key solution that the standard errors need anyway)."""
 
-SHARED_KEY_RATIO = 0.5
-"""The target is taken to share the noise of the fit's key when the mean squared
+SHARED_KEY_RATIO = 0.1
+"""The target is taken to share the noise of the fit's key when the median squared
 residual at that key is below this fraction of the other keys' (for an independent
-target the two differ by the few degrees of freedom fitted)."""
+target the two differ by the few degrees of freedom fitted; for a target rendered with
+the fit's key and samples it is ~0)."""
 
 MAX_LOG_STEP = 0.5
 """The largest move of one decorrelated Gauss-Newton step, in any log-parameter."""
@@ -288,8 +290,9 @@ def estimate(value, args: FitArgs, r0: np.ndarray, J0: np.ndarray, used: np.ndar
     # a target that shares the noise of the fit's key (rendered with it: an inverse crime
     # with common random numbers) fits that key far better than any other; the
     # decorrelation assumes the target independent of every key, so keep the fixed-key minimum
-    r2 = np.mean((R * used) ** 2, axis=1)
-    shared = bool(r2[0] < SHARED_KEY_RATIO * np.mean(r2[1:]))
+    # (medians: a few fireflies at one key must not pass for a better fit at the others)
+    r2 = (R[:, used] ** 2) if used.any() else np.zeros((K1, 1))
+    shared = bool(np.median(r2[0]) < SHARED_KEY_RATIO * np.median(r2[1:]))
     if shared:
         rounds = 0
     flat, trail = flat0, []
