@@ -44,12 +44,13 @@ import dipole
 
 from . import _media
 from ._geometry import all_hits, dot, inside_media, layout, lookup, normalize, slot_normal
-from ._lights import n_random_lights, sample_lights, snell_cos, transmittance_to_light
+from ._lights import beam_mask, n_random_lights, sample_lights, snell_cos, transmittance_to_light
 from ._sampling import onb, uniform
 from ._scene import Scene
 
 DIM_BSSRDF = 2048
 DIM_SINGLE = 2048 + 4096
+DIM_BEAM = 1 << 19  # probe points on the beams' footprints: DIM_BEAM + 2 (N k + j)
 
 _AXIS_P = (0.5, 0.25, 0.25)
 
@@ -98,19 +99,66 @@ def _entry_fresnel(cos_light, n_light, n_out, ior):
     return jnp.where(exists, dipole.fresnel_transmittance(cos_out, ior / n_out), 0.0)
 
 
-def irradiance_in(scene: Scene, table, x, n, slot, ior, u):
-    """E_t(x) (3,): irradiance at x on `slot` transmitted through its boundary."""
+def irradiance_in(scene: Scene, table, x, n, slot, ior, u, *, without_beams: bool = False):
+    """E_t(x) (3,): irradiance at x on `slot` transmitted through its boundary. With
+    `without_beams` the directional lights that are beams (finite `beam_radius`) are left
+    out: `diffusion` estimates their part by sampling their footprint (`beam_irradiance_in`)."""
     ins = _outside_media(scene, x, slot)
     n_out, _ = _media.current(table, ins)
     ls = sample_lights(scene, x, n, u)
     if ls.wi.shape[0] == 0:
         return jnp.zeros(3, x.dtype)
+    dl = scene.directional_lights
+    if without_beams and dl.beam_radius is not None:
+        n_p = scene.point_lights.position.shape[0]
+        keep = jnp.ones(ls.wi.shape[0], x.dtype).at[n_p:n_p + dl.direction.shape[0]].set(
+            jnp.where(jnp.isfinite(dl.beam_radius), 0.0, 1.0))
+        ls = ls._replace(li=ls.li * keep[:, None])
     cos = dot(ls.wi, n[None, :])
     T, n_light = jax.vmap(lambda w, d, li: _light_transmittance(scene, table, x, w, d, slot, ins, li))(
         ls.wi, ls.dist, ls.light)
     ft = _entry_fresnel(jnp.maximum(cos, 0), n_light, n_out, ior)
     lit = (cos > 0)[:, None]
     return jnp.sum(jnp.where(lit, ls.li * (cos * ft)[:, None] * T, 0.0), axis=0)
+
+
+def beam_irradiance_in(scene: Scene, table, x, n, slot, ior, k):
+    """E_t(x) (3,) from directional light k alone (its beam mask included)."""
+    dl = scene.directional_lights
+    ins = _outside_media(scene, x, slot)
+    n_out, _ = _media.current(table, ins)
+    wi = -dl.direction[k]
+    cos = dot(wi, n)
+    T, n_light = _light_transmittance(scene, table, x, wi, jnp.asarray(jnp.inf, x.dtype), slot, ins, -1)
+    ft = _entry_fresnel(jnp.maximum(cos, 0), n_light, n_out, ior)
+    mask = beam_mask(dl, x)[k]
+    return jnp.where(cos > 0, dl.irradiance[k] * mask * cos * ft * T, 0.0)
+
+
+def beam_point(scene: Scene, slot, k, u):
+    """A point on `slot`'s surface inside directional light k's beam, uniform in the beam's
+    cross-section (radius rho = R sqrt(u0)): the first crossing of the line along the beam
+    through that point of the cross-section. Returns (x_i, n_i, pdf per scene-unit area
+    on the surface = |cos theta_i| / (pi R^2), valid)."""
+    dl = scene.directional_lights
+    d = dl.direction[k]
+    R = jnp.where(jnp.isfinite(dl.beam_radius[k]), dl.beam_radius[k], 0.0)
+    e1, e2 = onb(d)
+    rho = R * jnp.sqrt(u[0])
+    phi = 2 * jnp.pi * u[1]
+    q = dl.beam_origin[k] + rho * (jnp.cos(phi) * e1 + jnp.sin(phi) * e2)
+    t0, t1, p0, p1 = all_hits(scene, q, d)
+    t0, t1, p0, p1 = t0[slot], t1[slot], p0[slot], p1[slot]
+    ok0 = jnp.isfinite(t0)
+    t = jnp.where(ok0, t0, jnp.where(jnp.isfinite(t1), t1, 0.0))  # the entry (a plane has one root)
+    part = jnp.where(ok0, p0, p1)
+    x_i = q + t * d
+    n_i = slot_normal(scene, x_i, slot, part)
+    cos_i = jnp.abs(dot(n_i, d))
+    valid = (ok0 | jnp.isfinite(t1)) & (R > 0) & (cos_i > 0)
+    area = jnp.pi * R * R
+    pdf = jnp.where(valid, cos_i / jnp.where(area > 0, area, 1.0), 1.0)
+    return x_i, n_i, pdf, valid
 
 
 class RadiusSampler(NamedTuple):
@@ -177,6 +225,25 @@ def _probe(scene: Scene, x_o, n_o, slot, u, sampler: RadiusSampler, mm):
     return x_i, n_i, pdf, valid
 
 
+def _probe_density(x_o, n_o, x_i, n_i, sampler: RadiusSampler, mm):
+    """The probe rays' density at x_i (per mm^2) before the division by the number of
+    crossings of the probe segment, zero outside the r_max ball of every channel: the
+    function the multiple-importance weights between probe points and beam points use
+    (the same one in both strategies, so the weights sum to one; zero wherever probe
+    rays cannot reach, so the beam points alone cover those)."""
+    s_ax, t_ax = onb(n_o)
+    d = (x_i - x_o) * mm
+    dd = dot(d, d)
+    near = dd < sampler.r_max * sampler.r_max  # (3,) per channel
+    pdf = 0.0
+    for axis, pa in zip((n_o, s_ax, t_ax), _AXIS_P):
+        along = dot(d, axis)
+        r_a = jnp.sqrt(jnp.maximum(dd - along * along, 0))
+        pc = jnp.where(near, sampler.pdf(r_a), 0.0)
+        pdf = pdf + pa * jnp.mean(pc) * jnp.abs(dot(n_i, axis))
+    return pdf
+
+
 def diffusion(scene: Scene, table, ev, seed, pid):
     """F_t(x_o) / pi * integral R E_t dA, estimated with `sss_samples` probe points, with
     R the material's profile: J01's R_d, or for PBD its multiple-scattering part. Returns
@@ -204,22 +271,70 @@ def diffusion(scene: Scene, table, ev, seed, pid):
     dims = DIM_BSSRDF + jnp.arange(N * (6 + 2 * K))
     u = uniform(seed, pid, dims, dt).reshape(N, 6 + 2 * K)
 
-    def one(uj):
-        x_i, n_i, pdf, valid = _probe(scene, ev.p, ev.n, ev.slot, uj[:6], sampler, mm)
+    def prof(x_i):
         r = jnp.sqrt(dot(x_i - ev.p, x_i - ev.p)) * mm
         z = jnp.zeros(3, dt)
         rd, rs = (dipole.profile(r, sa, ss, g, eta), z) if "dipole" in models else (z, z)  # 1/mm^2
         if "pbd" in models:
             ms_p, ss_p = dipole.pbd_profile_rows(r, rows)
             rd, rs = jnp.where(is_pbd, ms_p, rd), jnp.where(is_pbd, ss_p, rs)
-        E = irradiance_in(scene, table, x_i, n_i, ev.slot, ior, uj[6:].reshape(K, 2))
+        return rd, rs
+
+    dl = scene.directional_lights
+    beams = dl.beam_radius is not None
+
+    if beams:
+        nb = dl.direction.shape[0]
+        finite = jnp.isfinite(dl.beam_radius)
+        r_b = jnp.where(finite, dl.beam_radius, 0.0)
+
+        def beam_density(x_i, n_i):
+            """(nb,) the beam points' density at x_i per mm^2 (`beam_point`)."""
+            cos_b = jnp.abs(dot(dl.direction, n_i))
+            area = jnp.pi * r_b * r_b * (mm * mm)
+            return jnp.where(finite & (area > 0), beam_mask(dl, x_i) * cos_b / jnp.where(area > 0, area, 1.0), 0.0)
+
+        def beams_at(x_i, n_i, p_probe):
+            """Irradiance from the beams at a probe point, each weighted by the balance heuristic."""
+            pb = beam_density(x_i, n_i)
+            Eb = jax.vmap(lambda k: beam_irradiance_in(scene, table, x_i, n_i, ev.slot, ior, k))(jnp.arange(nb))
+            wb = jnp.where(p_probe > 0, p_probe / jnp.where(p_probe + pb > 0, p_probe + pb, 1.0), 0.0)
+            return jnp.sum(jnp.where(finite, wb, 0.0)[:, None] * Eb, axis=0)
+
+    def one(uj):
+        x_i, n_i, pdf, valid = _probe(scene, ev.p, ev.n, ev.slot, uj[:6], sampler, mm)
+        rd, rs = prof(x_i)
+        E = irradiance_in(scene, table, x_i, n_i, ev.slot, ior, uj[6:].reshape(K, 2), without_beams=beams)
+        if beams:
+            E = E + beams_at(x_i, n_i, _probe_density(ev.p, ev.n, x_i, n_i, sampler, mm))
         w = jnp.where(valid, E / pdf, 0.0)
         return rd * w, rs * w, jnp.where(valid, E, 0.0), valid
 
     est, est_s, E, valid = jax.vmap(one)(u)
     n_valid = jnp.maximum(jnp.sum(valid), 1)
+    est, est_s = jnp.mean(est, axis=0), jnp.mean(est_s, axis=0)
+    if beams:
+        # a beam lights only its footprint: its part of the integral is estimated by
+        # multiple importance sampling (balance heuristic) of the probe points and of
+        # points sampled in the footprint (uniform in the beam's cross-section); the
+        # probe points alone would rarely land in a narrow beam far from x_o, the beam
+        # points alone resolve the profile's peak at r = 0 poorly inside a wide beam
+        ub = uniform(seed, pid, DIM_BEAM + jnp.arange(nb * N * 2), dt).reshape(nb, N, 2)
+
+        def one_beam(k, uk):
+            x_i, n_i, _, valid = beam_point(scene, ev.slot, k, uk)
+            rd, rs = prof(x_i)
+            Eb = beam_irradiance_in(scene, table, x_i, n_i, ev.slot, ior, k)
+            pb = beam_density(x_i, n_i)[k]
+            pp = _probe_density(ev.p, ev.n, x_i, n_i, sampler, mm)
+            w = jnp.where(valid & (pb > 0), Eb / jnp.where(pb > 0, pb + pp, 1.0), 0.0)  # (pb / (pb + pp)) Eb / pb
+            return rd * w, rs * w
+
+        eb, eb_s = jax.vmap(lambda k, uu: jax.vmap(lambda x: one_beam(k, x))(uu))(jnp.arange(nb), ub)
+        est = est + jnp.sum(jnp.mean(eb, axis=1), axis=0)
+        est_s = est_s + jnp.sum(jnp.mean(eb_s, axis=1), axis=0)
     scale = ft_o / jnp.pi
-    return scale * jnp.mean(est, axis=0), scale * jnp.mean(est_s, axis=0), jnp.sum(E, axis=0) / n_valid
+    return scale * est, scale * est_s, jnp.sum(E, axis=0) / n_valid
 
 
 def single(scene: Scene, table, ev, seed, pid):

@@ -3,7 +3,8 @@
 `sample_lights` returns, for one shading point, every light sample as a direction, a
 distance and ``li`` = incident radiance / (pdf in solid angle x samples per light), so
 that irradiance is ``sum(li * cos) * visibility``: point and directional lights are
-deltas (one sample each); sphere lights are sampled uniformly in the cone they subtend;
+deltas (one sample each; a directional light with a beam lights only the points inside
+it, `beam_mask`); sphere lights are sampled uniformly in the cone they subtend;
 the environment is sampled cosine-weighted about the normal (``env="cosine"``) or
 uniformly over the sphere (``env="sphere"``, for points inside a medium).
 """
@@ -42,6 +43,20 @@ def has_lights(scene: Scene) -> bool:
             + n_random_lights(scene)) > 0
 
 
+def beam_mask(dl, p):
+    """(K,) 1 where point p lies inside directional light k's beam (within `beam_radius` of
+    the axis through `beam_origin` along `direction`), 0 outside; None for a scene without
+    beams (every directional light lights everything). The beam is a cylinder, so the
+    mask is the same at every point of a line along the light's direction: a shadow ray
+    towards the light starts inside the beam exactly where it arrives inside it."""
+    if dl.beam_radius is None:
+        return None
+    v = p[None, :] - dl.beam_origin
+    along = dot(v, dl.direction)
+    perp = v - along[:, None] * dl.direction
+    return jnp.where(dot(perp, perp) < dl.beam_radius**2, 1.0, 0.0).astype(p.dtype)
+
+
 def sample_lights(scene: Scene, p, n, u, *, env: str = "cosine") -> LightSamples:
     """All light samples at point p (normal n, used by env="cosine"). u: (K_random, 2)."""
     dt = p.dtype
@@ -60,7 +75,8 @@ def sample_lights(scene: Scene, p, n, u, *, env: str = "cosine") -> LightSamples
         k = dl.direction.shape[0]
         wis.append(-dl.direction)
         dists.append(jnp.full((k,), jnp.inf, dt))
-        lis.append(dl.irradiance)
+        mask = beam_mask(dl, p)
+        lis.append(dl.irradiance if mask is None else dl.irradiance * mask[:, None])
         ids.append(jnp.full((k,), -1))
     used = 0
     sl = scene.sphere_lights

@@ -227,6 +227,11 @@ LIGHT_KEYS = {
     "sphere": ("center", "radius", "radiance"),
     "environment": ("radiance",),
 }
+OPTIONAL_LIGHT_KEYS = {
+    # a collimated beam: the directional light restricted to the cylinder of radius
+    # beam_radius around the axis through beam_origin along direction (render._lights.beam_mask)
+    "directional": ("beam_origin", "beam_radius"),
+}
 MATERIAL_KEYS = {
     "diffuse": ("albedo", "checker"),
     "mirror": ("reflectance",),
@@ -418,7 +423,7 @@ def _light(i, table, source):
     if not isinstance(table, dict):
         _fail(source, where, "expected a table ([[lights]])")
     ltype = _type_name(table, tuple(LIGHT_KEYS), source, where, "light")
-    _check_keys(table, ("type",) + LIGHT_KEYS[ltype], source, where)
+    _check_keys(table, ("type",) + LIGHT_KEYS[ltype] + OPTIONAL_LIGHT_KEYS.get(ltype, ()), source, where)
     for key in LIGHT_KEYS[ltype]:
         if key not in table:
             _fail(source, where, f"missing key {key!r} for a {ltype} light")
@@ -427,8 +432,16 @@ def _light(i, table, source):
                            intensity=_rgb(table["intensity"], source, where, "intensity"))
     if ltype == "directional":
         d = _vec3(table["direction"], source, where, "direction", nonzero=True)
-        return ltype, dict(direction=_unit(d),
-                           irradiance=_rgb(table["irradiance"], source, where, "irradiance"))
+        params = dict(direction=_unit(d), irradiance=_rgb(table["irradiance"], source, where, "irradiance"))
+        beam = [k for k in OPTIONAL_LIGHT_KEYS["directional"] if k in table]
+        if len(beam) == 1:
+            missing = ({"beam_origin", "beam_radius"} - set(beam)).pop()
+            _fail(source, where, f"{beam[0]} needs {missing}: a beam is given by both beam_origin (a point on its "
+                  f"axis, a list of 3 numbers) and beam_radius (> 0, scene units)")
+        if beam:
+            params["beam_origin"] = _vec3(table["beam_origin"], source, where, "beam_origin")
+            params["beam_radius"] = _number(table["beam_radius"], source, where, "beam_radius", positive=True)
+        return ltype, params
     if ltype == "sphere":
         return ltype, dict(center=_vec3(table["center"], source, where, "center"),
                            radius=_number(table["radius"], source, where, "radius", positive=True),
@@ -473,11 +486,13 @@ def _shape(i, table, source, materials):
     return kind, params, mat, priority
 
 
-_POSITIVE_LEAVES = ("radius", "height", "checker.size", "ior", "mm_per_unit")
+_POSITIVE_LEAVES = ("radius", "height", "checker.size", "ior", "mm_per_unit", "beam_radius")
 
 
 def _fits(name, value, dtype, source, where) -> None:
     """Fail unless `value` (float64) stays finite, and positive where it must be, in `dtype`."""
+    if name == "beam_radius" and value == math.inf:  # a light without a beam in a scene with beams
+        return
     cast = np.asarray(value, np.float64).astype(dtype)
     name = name.replace("checker_", "checker.")  # as written in the file
     if not np.all(np.isfinite(cast)):
@@ -501,6 +516,22 @@ def _stack(rows: list[tuple[str, dict]], fields: dict[str, tuple[int, ...]], dty
 
         out[name] = jnp.asarray(arr, dtype=dtype)
     return out
+
+
+def _directional_fields(rows) -> dict:
+    """The fields of the directional lights' arrays: the beam's only where some light has one
+    (a scene without beams carries none and pays nothing)."""
+    fields = {"direction": (3,), "irradiance": (3,)}
+    if any("beam_radius" in r for _, r in rows):
+        fields.update(beam_origin=(3,), beam_radius=())
+    return fields
+
+
+def _beam_rows(rows):
+    """Directional light rows; where some light is a beam, the others get radius inf."""
+    if not any("beam_radius" in r for _, r in rows):
+        return rows
+    return [(w, {"beam_origin": np.zeros(3), "beam_radius": math.inf, **r}) for w, r in rows]
 
 
 class CheckedScene(NamedTuple):
@@ -727,7 +758,7 @@ def _scene_from_dict(data, source, dtype, overrides, sss_model=None, build=True,
         planes=Planes(**stack(shape_rows["plane"], {"point": (3,), "normal": (3,), "u_axis": (3,)})),
         cylinders=Cylinders(**stack(shape_rows["cylinder"], {"base": (3,), "axis": (3,), "radius": (), "height": ()})),
         point_lights=PointLights(**stack(light_rows["point"], {"position": (3,), "intensity": (3,)})),
-        directional_lights=DirectionalLights(**stack(light_rows["directional"], {"direction": (3,), "irradiance": (3,)})),
+        directional_lights=DirectionalLights(**stack(_beam_rows(light_rows["directional"]), _directional_fields(light_rows["directional"]))),
         sphere_lights=SphereLights(**stack(light_rows["sphere"], {"center": (3,), "radius": (), "radiance": (3,)})),
         environment=Environment(radiance=stack(env, {"radiance": (3,)})["radiance"][0] if env else jnp.zeros(3, dtype)),
         diffuse=Diffuse(**stack(mat_rows["diffuse"], {"albedo": (3,), "checker_albedo": (3,), "checker_size": ()})),

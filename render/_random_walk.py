@@ -292,7 +292,12 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
         n_far, _ = _media.current(table, jnp.zeros_like(inside))  # directional lights: the outside medium
         conn = jax.vmap(lambda w: connect(_connect.sphere_direction, _connect.plane_direction, w,
                                           eta=med.ior[i] / n_far))(dl.direction)
-        L = L + jnp.sum(dl.irradiance * jax.vmap(lambda c: arriving(c, n_far))(conn), axis=0)
+        E = dl.irradiance
+        if dl.beam_radius is not None:  # a beam lights the boundary point p only inside it
+            from ._lights import beam_mask
+
+            E = E * jax.vmap(lambda c, k: beam_mask(dl, c.p)[k])(conn, jnp.arange(dl.direction.shape[0]))[:, None]
+        L = L + jnp.sum(E * jax.vmap(lambda c: arriving(c, n_far))(conn), axis=0)
     if K == 0:
         return L, jnp.asarray(False)
 

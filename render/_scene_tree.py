@@ -59,8 +59,15 @@ class PointLights(eqx.Module):
 
 
 class DirectionalLights(eqx.Module):
+    """Directional lights; a light with a beam lights only the points within
+    `beam_radius` of the axis through `beam_origin` along `direction` (a collimated beam,
+    `render._lights.beam_mask`). Both beam fields are None in a scene without beams (it
+    pays nothing); otherwise a light without a beam has radius inf."""
+
     direction: Float[Array, "n 3"]  # unit, the way the light travels
     irradiance: Float[Array, "n 3"]  # on a surface facing it
+    beam_origin: Float[Array, "n 3"] | None = None  # a point on the beam's axis
+    beam_radius: Float[Array, " n"] | None = None  # scene units (inf: no beam)
 
 
 class SphereLights(eqx.Module):
