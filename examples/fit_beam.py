@@ -4,12 +4,13 @@ of the image fitted for sigma_a and sigma_s' per RGB channel (glassmilk's `fit`,
 Levenberg-Marquardt), for marble and for skim milk.
 
 The scene is examples/scenes/beam_slab.toml (a directional light with `beam_origin` and
-`beam_radius`: 0.5 mm, smaller than a pixel). The image is a strip of the photograph from the beam's centre
-outwards (W x 4 px, `--pixel` mm per pixel), long enough for about four diffusion
-lengths of the reddest channel. The fall-off spans many decades, so the strip is cut
+`beam_radius`: 0.5 mm, smaller than a pixel). The image is two strips of the photograph from the beam's centre
+outwards (W x 4 px each): one at `--pixel` mm per pixel, long enough for about five
+diffusion lengths of the reddest channel, and one 5x magnified, which resolves the first
+few mean free paths around the beam (where sigma_s' shows apart from sigma_a). The fall-off spans many decades, so the strip is cut
 into bands of columns (rings about the beam) and each band is a target of its own (the
-same image, a mask per band; the two columns that hold the beam's footprint are left out,
-as in Jensen's fit: the fall-off outside the beam is fitted): the fit's residuals are relative to each band's mean, and
+same image, a mask per band; the columns that hold the beam's footprint are left out:
+the fall-off outside the beam is fitted): the fit's residuals are relative to each band's mean, and
 the far bands, which carry the diffusion length, weigh as much as the bright centre.
 
 The target is rendered by the **dipole** (the model the fit uses: the test is of what the
@@ -18,7 +19,7 @@ samples per pixel, plus Gaussian camera noise of `--noise` (2 %) of each pixel's
 (a bracketed high-dynamic-range photograph: about constant relative noise). The fit
 starts from every coefficient off by x2 (sigma_a) and x0.5 (sigma_s).
 
-    python examples/fit_beam.py            # marble and skim milk, 48x4 px, fit 4 spp x 8 probe points
+    python examples/fit_beam.py            # marble and skim milk, 96x4 px, fit 16 spp x 16 probe points
     python examples/fit_beam.py --quick    # marble only, 16x2 px, 1 spp x 4, 3 steps (the test suite)
 """
 
@@ -31,8 +32,9 @@ import numpy as np
 
 from _example_common import SCENES, parser, script_main
 
-# per material: the preset and the strip's pixel size (mm): four diffusion lengths of red
-MATERIALS = {"marble": ("marble", 1.0), "skimmilk": ("skimmilk", 2.0)}
+# per material: the preset and the strip's pixel size (mm): 96 px span about five diffusion
+# lengths of red (8.5 mm in marble, 18 mm in skim milk)
+MATERIALS = {"marble": ("marble", 0.5), "skimmilk": ("skimmilk", 1.0)}
 
 
 def strip_scene(preset: str, pixel_mm: float, width: int, height: int, settings: dict):
@@ -56,18 +58,20 @@ def strip_scene(preset: str, pixel_mm: float, width: int, height: int, settings:
                                sigma_s=np.asarray(pre.sigma_s, np.float64), ior=float(pre.eta))
 
 
-SKIP = 2  # columns 0 and 1 hold the beam's footprint (x in [-pixel, pixel], beam radius <= pixel)
-
-
-def band_masks(width: int, height: int, bands: int) -> list[np.ndarray]:
-    """`bands` masks of consecutive columns from column SKIP on (equal widths)."""
-    edges = np.linspace(SKIP, width, bands + 1).round().astype(int)
+def band_masks(width: int, height: int, bands: int, skip: int) -> list[np.ndarray]:
+    """`bands` masks of consecutive columns from column `skip` on (equal widths)."""
+    edges = np.linspace(skip, width, bands + 1).round().astype(int)
     out = []
     for a, b in zip(edges[:-1], edges[1:]):
         m = np.zeros((height, width), bool)
         m[:, a:b] = True
         out.append(m)
     return out
+
+
+def outside_beam(radius: float, pixel: float) -> int:
+    """The first column wholly outside the beam: pixel c covers x in [(c - 1) pixel, c pixel]."""
+    return int(np.ceil(radius / pixel - 1e-9)) + 1
 
 
 def fit_one(name: str, args, rng) -> dict:
@@ -81,27 +85,37 @@ def fit_one(name: str, args, rng) -> dict:
         pixel = args.pixel
     if args.quick:
         width, height, bands, settings, steps = 16, 2, 2, dict(spp=1, sss_samples=4, light_samples=1), 3
-        pixel *= 3
+        pixel *= 6
     else:
-        width, height, bands, settings, steps = args.width, 4, args.bands, dict(spp=args.spp, sss_samples=8,
+        width, height, bands, settings, steps = args.width, 4, args.bands, dict(spp=args.spp, sss_samples=16,
                                                                                  light_samples=1), args.max_steps
-    scene = strip_scene(preset, pixel, width, height, settings)
-    true = scene.material_params("slab")
+    # two strips of the same photograph: the whole fall-off, and the first pixels around
+    # the beam magnified 5x (the same image size: one compiled render for both)
+    views = [(pixel, bands), (pixel / 5, max(2, bands // 2))]
+    scenes = [strip_scene(preset, px, width, height, settings) for px, _ in views]
+    true = scenes[0].material_params("slab")
     sa_true, ss_true = np.asarray(true["sigma_a"], np.float64), np.asarray(true["sigma_s"], np.float64)
-    # the target: another seed, 4x the samples, then the camera's relative noise
-    better = scene.with_settings(spp=4 * scene.settings.spp, seed=scene.settings.seed + 1)
-    clean = np.asarray(render.render(better), np.float64)
-    target = clean * (1 + args.noise * rng.standard_normal(clean.shape))
-    masks = band_masks(width, height, bands)
+    radius = float(scenes[0].directional_lights.beam_radius[0])
+    per_scene, targets, masks = [], [], []
+    for scene, (px, nb) in zip(scenes, views):
+        # the target: another seed, 4x the samples, then the camera's relative noise
+        better = scene.with_settings(spp=4 * scene.settings.spp, seed=scene.settings.seed + 1)
+        clean = np.asarray(render.render(better), np.float64)
+        target = clean * (1 + args.noise * rng.standard_normal(clean.shape))
+        for m in band_masks(width, height, nb, outside_beam(radius, px)):
+            per_scene.append(scene)
+            targets.append(target)
+            masks.append(m)
+    scene = scenes[0]
     init = {"slab": {"sigma_a": 2 * sa_true, "sigma_s": 0.5 * ss_true}}
-    print(f"fit_beam {name}: {width}x{height} px of {pixel:g} mm, beam radius "
-          f"{float(scene.directional_lights.beam_radius[0]):g} mm, fit spp {scene.settings.spp} x "
+    print(f"fit_beam {name}: two strips of {width}x{height} px, {pixel:g} and {pixel / 5:g} mm per pixel, beam radius "
+          f"{radius:g} mm, fit spp {scene.settings.spp} x "
           f"{scene.settings.sss_samples} probe points, target 4x spp with another seed and {100 * args.noise:g} % "
-          f"noise, {bands} bands, start: sigma_a x2, sigma_s x0.5", flush=True)
+          f"noise, {len(targets)} bands, start: sigma_a x2, sigma_s x0.5", flush=True)
     t0 = time.perf_counter()
-    res = fit.fit_materials(scene, [target] * bands, "slab", mask=masks, init=init, max_steps=steps,
+    res = fit.fit_materials(per_scene, targets, "slab", mask=masks, init=init, max_steps=steps,
                             resample=0 if args.quick else 2, jacobian_keys=2 if args.quick else 4,
-                            target_noise=args.noise, key=jax.random.key(scene.settings.seed))
+                            key=jax.random.key(scene.settings.seed))
     seconds = time.perf_counter() - t0
     m = res.materials["slab"]
     print(res.summary())
@@ -128,13 +142,13 @@ def main(argv=None):
     p = parser(__doc__)
     p.add_argument("--materials", default=None, help="comma-separated: marble,skimmilk (default both; marble with --quick)")
     p.add_argument("--noise", type=float, default=0.02, help="the target's relative camera noise per pixel (default 0.02)")
-    p.add_argument("--width", type=int, default=48, help="strip length in pixels (default 48)")
-    p.add_argument("--pixel", type=float, help="mm per pixel (default: 1 for marble, 2 for skim milk)")
+    p.add_argument("--width", type=int, default=96, help="strip length in pixels (default 96)")
+    p.add_argument("--pixel", type=float, help="mm per pixel (default: 0.5 for marble, 1 for skim milk)")
     p.add_argument("--bands", type=int, default=8, help="rings (bands of columns) fitted as separate targets (default 8)")
     p.add_argument("--max-steps", type=int, default=30)
     args = p.parse_args(argv)
     if args.spp is None:
-        args.spp = 4
+        args.spp = 16
     names = (args.materials or ("marble" if args.quick else "marble,skimmilk")).split(",")
     for n in names:
         if n not in MATERIALS:

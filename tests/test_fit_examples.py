@@ -1,4 +1,4 @@
-"""examples/fit_marble.py, fit_milk.py, fit_photo.py and gradient_image.py run with --quick and write their
+"""examples/fit_marble.py, fit_milk.py, fit_photo.py, fit_beam.py and gradient_image.py run with --quick and write their
 files (finite images; the fitted TOML loads back)."""
 
 from __future__ import annotations
@@ -79,3 +79,16 @@ def test_fit_photo_quick(tmp_path, capsys):
     res = out["result"]
     assert res.num_steps <= 3 and res.loss_history[-1] < res.loss_history[0]
     assert res.white_balance[1] == 1 and res.exposure is not None and 0 < res.masks[0].sum() < 144
+
+
+def test_fit_beam_quick(tmp_path, capsys):
+    """The beam example (Jensen's measurement set-up): two strips of the photograph,
+    one target per band of columns, a fit that lowers the loss and a row per coefficient."""
+    out = _load("fit_beam").main(["--quick", "--out", str(tmp_path)])
+    text = capsys.readouterr().out
+    assert "fit_beam: done in" in text and "sigma_s'" in text
+    run = out["marble"]
+    res = run["result"]
+    assert res.num_steps <= 3 and res.loss_history[-1] < res.loss_history[0]
+    assert len(run["rows"]) == 6 and all(np.isfinite(r[3]) for r in run["rows"])
+    assert os.path.getsize(run["png"]) > 0
