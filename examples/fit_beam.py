@@ -91,7 +91,7 @@ def fit_one(name: str, args, rng) -> dict:
                                                                                  light_samples=1), args.max_steps
     # two strips of the same photograph: the whole fall-off, and the first pixels around
     # the beam magnified 5x (the same image size: one compiled render for both)
-    views = [(pixel, bands), (pixel / 5, max(2, bands // 2))]
+    views = [(pixel, bands), (pixel / 5, max(2, bands // 2))][:args.strips]
     scenes = [strip_scene(preset, px, width, height, settings) for px, _ in views]
     true = scenes[0].material_params("slab")
     sa_true, ss_true = np.asarray(true["sigma_a"], np.float64), np.asarray(true["sigma_s"], np.float64)
@@ -108,7 +108,8 @@ def fit_one(name: str, args, rng) -> dict:
             masks.append(m)
     scene = scenes[0]
     init = {"slab": {"sigma_a": 2 * sa_true, "sigma_s": 0.5 * ss_true}}
-    print(f"fit_beam {name}: two strips of {width}x{height} px, {pixel:g} and {pixel / 5:g} mm per pixel, beam radius "
+    print(f"fit_beam {name}: {len(views)} strip(s) of {width}x{height} px, {' and '.join(f'{v[0]:g}' for v in views)} "
+          f"mm per pixel, beam radius "
           f"{radius:g} mm, fit spp {scene.settings.spp} x "
           f"{scene.settings.sss_samples} probe points, target 4x spp with another seed and {100 * args.noise:g} % "
           f"noise, {len(targets)} bands, start: sigma_a x2, sigma_s x0.5", flush=True)
@@ -146,6 +147,8 @@ def main(argv=None):
     p.add_argument("--pixel", type=float, help="mm per pixel (default: 0.5 for marble, 1 for skim milk)")
     p.add_argument("--bands", type=int, default=8, help="rings (bands of columns) fitted as separate targets (default 8)")
     p.add_argument("--max-steps", type=int, default=30)
+    p.add_argument("--strips", type=int, choices=(1, 2), default=2,
+                   help="1: the fall-off strip alone; 2 (default): also the strip magnified 5x around the beam")
     args = p.parse_args(argv)
     if args.spp is None:
         args.spp = 16

@@ -240,7 +240,7 @@ def _probe_density(x_o, n_o, x_i, n_i, sampler: RadiusSampler, mm):
         along = dot(d, axis)
         r_a = jnp.sqrt(jnp.maximum(dd - along * along, 0))
         pc = jnp.where(near, sampler.pdf(r_a), 0.0)
-        pdf = pdf + pa * jnp.mean(pc) * jnp.abs(dot(n_i, axis))
+        pdf = pdf + pa * jnp.abs(dot(axis, n_i)) * jnp.mean(pc)
     return pdf
 
 

@@ -192,7 +192,9 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
     and cos the cosine between the light's propagation direction -d_in and -d. On a
     sphere or a plane (half-space) the connection is exact; inside a cylinder it is not
     found and the estimate is 0 (paths still find sphere lights and the environment by
-    themselves; point and directional lights then light nothing inside it).
+    themselves; point and directional lights then light nothing inside it). A
+    directional light with a beam lights p only inside its cylinder (`_lights.beam_mask`
+    at p, where the connection leaves towards the light).
 
     Sphere lights and the environment (`area_nee`; `u` (K, 2) uniforms, K =
     `n_area_samples`), `light_samples` samples each:
