@@ -109,7 +109,7 @@ def test_power_entering_the_slab_is_E_pi_R2_Ft(theta):
     assert float(jnp.min(E)) == 0.0
 
 
-@pytest.mark.parametrize("transport", ["whitted", "path"])
+@pytest.mark.parametrize("transport", ["whitted", pytest.param("path", marks=pytest.mark.slow)])
 def test_a_diffuse_floor_is_lit_inside_the_beam_only(transport):
     """A diffuse plane under a beam: radiance albedo / pi E cos(theta) at every pixel
     wholly inside the footprint, 0 at every pixel wholly outside it."""
@@ -182,7 +182,7 @@ def _reference(scene, R, E=10.0, sub=4):
     return per.sum(axis=(2, 3)) * E * float(dipole.fresnel_transmittance(1.0, eta))
 
 
-@pytest.mark.parametrize("R, model", [(0.3, "dipole"), (3.0, "dipole")])
+@pytest.mark.parametrize("R, model", [(0.3, "dipole"), pytest.param(3.0, "dipole", marks=pytest.mark.slow)])
 def test_dipole_image_of_a_beam_is_its_profile_over_the_beam(R, model):
     """The dipole's image of a beam of radius R on marble (no single scattering), a row of
     pixels from the beam's centre outwards, against F_t / pi E F_t(1) x the integral of
@@ -206,6 +206,7 @@ def test_dipole_image_of_a_beam_is_its_profile_over_the_beam(R, model):
 
 
 # -- the random walk and PBD -------------------------------------------------------------
+@pytest.mark.slow
 def test_random_walk_beam_zero_outside_and_wide_beam_is_the_plain_light():
     """The walk's next-event estimate through the plane: a beam wider than everything the
     image sees gives the plain directional light's image (to float rounding, the same
@@ -236,6 +237,7 @@ def test_random_walk_beam_against_the_dipole_far_from_the_beam():
     assert np.all(np.abs(mean - r) < 0.15 * r + 4.5 * se), (mean, r, se)
 
 
+@pytest.mark.slow
 def test_pbd_wide_beam_is_the_plain_light():
     """PBD with a beam wider than the image sees (probe points and beam points weighted
     by the balance heuristic) against the plain directional light: the same image within
