@@ -14,8 +14,8 @@ the fall-off outside the beam is fitted): the fit's residuals are relative to ea
 the far bands, which carry the diffusion length, weigh as much as the bright centre.
 
 The target is rendered by the **dipole** (the model the fit uses: the test is of what the
-set-up determines, not of the dipole's accuracy) with another seed at 4x the fit's
-samples per pixel, plus Gaussian camera noise of `--noise` (2 %) of each pixel's value
+set-up determines, not of the dipole's accuracy) at 4x the fit's samples per pixel
+(four renders with other keys, averaged), plus Gaussian camera noise of `--noise` (2 %) of each pixel's value
 (a bracketed high-dynamic-range photograph: about constant relative noise). The fit
 starts from every coefficient off by x2 (sigma_a) and x0.5 (sigma_s).
 
@@ -98,9 +98,11 @@ def fit_one(name: str, args, rng) -> dict:
     radius = float(scenes[0].directional_lights.beam_radius[0])
     per_scene, targets, masks = [], [], []
     for scene, (px, nb) in zip(scenes, views):
-        # the target: another seed, 4x the samples, then the camera's relative noise
-        better = scene.with_settings(spp=4 * scene.settings.spp, seed=scene.settings.seed + 1)
-        clean = np.asarray(render.render(better), np.float64)
+        # the target: 4x the samples with other keys (four renders averaged: the same
+        # compiled program), then the camera's relative noise
+        seed = scene.settings.seed
+        clean = np.mean([np.asarray(render.render(scene, jax.random.key(seed + 1 + i)), np.float64) for i in range(4)],
+                        axis=0)
         target = clean * (1 + args.noise * rng.standard_normal(clean.shape))
         for m in band_masks(width, height, nb, outside_beam(radius, px)):
             per_scene.append(scene)
@@ -111,7 +113,7 @@ def fit_one(name: str, args, rng) -> dict:
     print(f"fit_beam {name}: {len(views)} strip(s) of {width}x{height} px, {' and '.join(f'{v[0]:g}' for v in views)} "
           f"mm per pixel, beam radius "
           f"{radius:g} mm, fit spp {scene.settings.spp} x "
-          f"{scene.settings.sss_samples} probe points, target 4x spp with another seed and {100 * args.noise:g} % "
+          f"{scene.settings.sss_samples} probe points, target 4x spp (4 other keys) and {100 * args.noise:g} % "
           f"noise, {len(targets)} bands, start: sigma_a x2, sigma_s x0.5", flush=True)
     t0 = time.perf_counter()
     res = fit.fit_materials(per_scene, targets, "slab", mask=masks, init=init, max_steps=steps,
