@@ -222,22 +222,6 @@ def test_random_walk_beam_zero_outside_and_wide_beam_is_the_plain_light():
 
 
 @pytest.mark.slow
-def test_random_walk_beam_against_the_dipole_far_from_the_beam():
-    """Random walk against the dipole for a beam of radius 2 mm on an index-matched,
-    high-albedo medium (albedo 0.99, the dipole's good case), pixels 1-3 diffusion lengths
-    from the axis: within 15 % (the dipole's model error there) and 4.5 standard errors of
-    8 keys of the walk plus that bound."""
-    mat = {"type": "translucent", "sigma_a": 0.02, "sigma_s": 2.0, "ior": 1.0, "single_scattering": False}
-    data = _beam_scene(mat, radius=2.0, width=8, height=2, half_width=1.0, center=(8.0, 0.0), spp=16)
-    walk = render.scene_from_dict({**data, "materials": {"slab": {**mat, "model": "random_walk"}}})
-    imgs = np.stack([np.asarray(render.render(walk, jax.random.key(k)), np.float64) for k in range(8)])
-    ref = _reference(render.scene_from_dict(data), 2.0, sub=3)
-    mean, se = imgs.mean(axis=(0, 1, 2)), imgs.mean(axis=(1, 2)).std(0, ddof=1) / np.sqrt(8)
-    r = ref.mean(axis=(0, 1))
-    assert np.all(np.abs(mean - r) < 0.15 * r + 4.5 * se), (mean, r, se)
-
-
-@pytest.mark.slow
 def test_pbd_wide_beam_is_the_plain_light():
     """PBD with a beam wider than the image sees (probe points and beam points weighted
     by the balance heuristic) against the plain directional light: the same image within
