@@ -195,7 +195,9 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
     and cos the cosine between the light's propagation direction -d_in and -d. On a
     sphere or a plane (half-space) the connection is exact; inside a cylinder it is not
     found and the estimate is 0 (paths still find sphere lights and the environment by
-    themselves; point and directional lights then light nothing inside it).
+    themselves; point and directional lights then light nothing inside it). A
+    directional light with a beam lights p only inside its cylinder (`_lights.beam_mask`
+    at p, where the connection leaves towards the light).
 
     Sphere lights and the environment (`area_nee`; `u` (K, 2) uniforms, K =
     `n_area_samples`), `light_samples` samples each:
@@ -295,7 +297,12 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
         n_far, _ = _media.current(table, jnp.zeros_like(inside))  # directional lights: the outside medium
         conn = jax.vmap(lambda w: connect(_connect.sphere_direction, _connect.plane_direction, w,
                                           eta=med.ior[i] / n_far))(dl.direction)
-        L = L + jnp.sum(dl.irradiance * jax.vmap(lambda c: arriving(c, n_far))(conn), axis=0)
+        E = dl.irradiance
+        if dl.beam_radius is not None:  # a beam lights the boundary point p only inside it
+            from ._lights import beam_mask
+
+            E = E * jax.vmap(lambda c, k: beam_mask(dl, c.p)[k])(conn, jnp.arange(dl.direction.shape[0]))[:, None]
+        L = L + jnp.sum(E * jax.vmap(lambda c: arriving(c, n_far))(conn), axis=0)
     if K == 0:
         return L, jnp.asarray(False)
 
