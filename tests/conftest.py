@@ -61,6 +61,7 @@ SLOW_BY_BUDGET = {
     "tests/test_gradients.py::test_frozen_sampling_elsewhere_is_unbiased",
     "tests/test_render_forward.py::test_white_furnace_tree_is_exact[True]",
     "tests/test_fit_examples.py::test_fit_photo_quick",
+    "tests/test_fit_examples.py::test_fit_beam_quick",
     "tests/test_fit_examples.py::test_fit_marble_quick",
     "tests/test_single_samples.py::test_default_is_sss_samples_and_an_explicit_count_changes_only_single_scattering",
     "tests/test_fit_random_walk.py::test_random_walk_fit_recovers_an_inverse_crime",
