@@ -127,6 +127,7 @@ class FitResult:
     light_scale_err: np.ndarray | None = None
     lights: tuple[str, ...] = ()
     nuisance_lines: tuple[str, ...] = ()
+    sampling: Any = None  # fit._sampling.SamplingReport: how spp was set per solve, against the time budget
 
     def undetermined_directions(self) -> list[tuple[float, str]]:
         """(relative standard error, description) of every eigen-direction of the
@@ -180,6 +181,8 @@ class FitResult:
             lines += self.stage_lines()
         if len(self.ladder) > 1:
             lines += self.ladder_lines()
+        if self.sampling is not None and (self.sampling.mode == "auto" or self.sampling.budget is not None):
+            lines += self.sampling.lines()
         if self.budget is not None:
             lines += self.budget.lines()
         lines.append(self.determination())
@@ -245,6 +248,7 @@ class FitResult:
             "time_s": self.time_s,
             "step_time_s": self.step_time_s,
             "error_budget": None if self.budget is None else self.budget.as_dict(),
+            "sampling": None if self.sampling is None else self.sampling.as_dict(),
             "undetermined": [{"error": e, "direction": d} for e, d in self.undetermined_directions()],
         }
 

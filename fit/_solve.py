@@ -45,6 +45,8 @@ from ._uncertainty import estimate as estimate_uncertainty
 from ._determination import UNDETERMINED
 from ._ladder import check_solver, parse_models, scene_models, with_model
 from ._result import FitResult, MaterialFit, StageInfo
+from ._sampling import (AUTO_BUDGET, MEASURE_KEYS, RENDER_NOISE, SamplingReport, SolveRow, check_options, choose_spp,
+                        target_noise_detected)
 from ._targets import check_mask, check_target, read_mask, read_target
 
 SOLVERS = ("lm", "gn", "bfgs")
@@ -229,6 +231,78 @@ def _make_args(scenes, keys, targets, masks, materials, fit_exposure, nuisances=
                    nuisances)
 
 
+# --- the sampling the fitter chooses (fit._sampling) ----------------------------------------
+
+
+def _choose_sampling(stages, chosen_stage, report, y, args, res, jac, used_s, s_masks, stage0, spp0, evals0,
+                     target_noise, render_noise, budget, elapsed, compile_s, resample, jacobian_keys) -> float | None:
+    """After the first solve: measure the render's and the target's noise at its solution
+    (`MEASURE_KEYS` more keys), choose spp for every later stage the schedule leaves free
+    (`fit._sampling.choose_spp`), write the choices into `stages` and `report`, and
+    return the cost of one evaluation x k^2 / spp measured by the extra keys (None:
+    nothing measured, because no later stage is free or the budget is spent)."""
+    later = [i for i in range(1, len(stages)) if stages[i].spp is None and stages[i].sss_samples is None]
+    if not later:
+        report.notes.append("every later stage sets its own spp / sss_samples: nothing chosen")
+        return None
+    if budget is not None and elapsed >= budget:
+        report.notes.append(f"budget: {elapsed:.0f} s of {budget:.0f} s spent by the first solve: no noise measured, "
+                            f"the later stages keep the scene's samples")
+        return None
+    informative = used_s & (np.any(np.asarray(jac) != 0, axis=1) | (np.asarray(res) != 0))
+    t0 = time.perf_counter()
+    _, noise = estimate_uncertainty(y, args, res, jac, informative, s_masks, keys=MEASURE_KEYS,
+                                    target_noise=target_noise)
+    eval_s = (time.perf_counter() - t0) / MEASURE_KEYS
+    k0 = stage0.downsample
+    render_var = float(noise.render)
+    if target_noise is not None:
+        vt_full, report.target_source = float(target_noise) ** 2, "given"
+    else:
+        vt_full = float(noise.target) * k0 ** 2
+        report.target_source = (f"estimated at the first solve's solution from pixel-to-pixel differences"
+                                + (f", at 1/{k0} resolution x {k0}" if k0 > 1 else ""))
+    report.target_noise = float(np.sqrt(vt_full))
+    if report.rows:
+        report.rows[-1].ratio = float(np.sqrt(render_var / (vt_full / k0 ** 2))) if vt_full > 0 else float("inf")
+        report.rows[-1].ratio_source = "measured"
+    if target_noise is None and not target_noise_detected(float(noise.target), render_var, int(informative.sum())):
+        report.notes.append(f"the target's noise ({100 * np.sqrt(max(noise.target, 0)):.2g}% per residual, estimated) "
+                            f"is not measurably above 0 next to the render's ({100 * np.sqrt(render_var):.2g}%): a "
+                            f"noise-free target, or one whose noise is too small to tell; the scene's {spp0} spp kept "
+                            f"(give target_noise / --target-noise to set the goal)")
+        for i in later:
+            stages[i] = dataclasses.replace(stages[i], spp=spp0)
+        return eval_s * k0 ** 2 / spp0
+    left = None if budget is None else budget - elapsed - MEASURE_KEYS * eval_s
+    n_solve = max(3, -(-evals0 // 2))  # a later solve starts nearer the solution
+    # intermediate stages first, each at most an equal share of what is left; the last gets the rest
+    for i in later:
+        last = i == len(stages) - 1
+        k = stages[i].downsample
+        goal = render_noise if last else 2 * render_noise
+        n = n_solve * (1 + resample) + jacobian_keys + 1 if last else n_solve
+        share = None
+        if left is not None:
+            share = left - compile_s if last else (left - compile_s) / (len(stages) - i)
+        c = choose_spp(spp0, render_var, vt_full / k ** 2, goal, eval_s * (k0 / k) ** 2, n, share)
+        stages[i] = dataclasses.replace(stages[i], spp=c.spp)
+        chosen_stage.add(i)
+        report.predicted[i] = c.ratio
+        if left is not None:
+            left -= c.time_s + compile_s
+        need = ("a noise-free target" if c.needed_spp == float("inf") else f"{c.needed_spp:.0f} spp")
+        if c.limit == "budget":
+            report.notes.append(f"stage {i}: the goal ({goal:g}) needs {need}; the budget allows {c.spp} spp "
+                                f"(predicted render noise / target noise {c.ratio:.2f})")
+        elif c.limit == "cap":
+            report.notes.append(f"stage {i}: the goal ({goal:g}) needs {need}; capped at {c.spp} spp "
+                                f"(MAX_FACTOR x the scene's; predicted ratio {c.ratio:.2f})")
+        report.notes.append(f"stage {i}: {c.spp} spp chosen, predicted render noise / target noise {c.ratio:.2f}, "
+                            f"about {c.time_s:.0f} s")
+    return eval_s * k0 ** 2 / spp0
+
+
 # --- the fit ---------------------------------------------------------------------------------
 
 
@@ -261,6 +335,9 @@ def fit_materials(
     fit_white_balance: bool = False,
     fit_light_scale: bool = False,
     mask_object: bool | float = False,
+    sampling: str = "scene",
+    budget: float | None = None,
+    render_noise: float = RENDER_NOISE,
 ) -> FitResult:
     """Fit sigma_a and sigma_s (RGB, 1/mm) of translucent `materials` so that renders of
     `scene` match `targets`.
@@ -331,6 +408,18 @@ def fit_materials(
       materials (`fit.object_coverage`); a number in (0, 1]: pixels covered at least
       that much. Combined with `mask` (both must select a pixel).
 
+    - `sampling`: ``"scene"`` (default: the scene's spp / sss_samples, and the
+      schedule's); ``"auto"``: the fitter chooses the camera samples per pixel of every
+      stage after the first (whose own spp / sss the schedule does not set) so that the
+      render's noise is `render_noise` (0.5) x the target's in the last stage, within
+      `budget` (`fit._sampling`; the command line's default when --spp / --sss-samples
+      are not given). Without a schedule, "auto" solves first at 1/2 resolution (images
+      of 32 px and more) at the scene's samples, then at full resolution at the chosen.
+    - `budget`: seconds of wall time for the whole fit (compilation included; default
+      `fit._sampling.AUTO_BUDGET` = 600 with ``sampling="auto"``, none otherwise): caps
+      the chosen samples, the steps of every solve after the first and the re-freezing
+      rounds, reported in `FitResult.sampling`.
+
     **Returns:** a `FitResult`. Standard errors (log-parameters, propagated to 1/mm by
     the delta method: err(sigma) = sigma err(log sigma)) are those of the last stage;
     n counts the residuals inside the mask that depend on the unknowns or are not zero.
@@ -349,6 +438,7 @@ def fit_materials(
 
         return run_ladder(fit_materials, scene, targets, materials, rungs, kwargs)
     t_start = time.perf_counter()
+    check_options(sampling, budget, render_noise)
     if solver not in SOLVERS:
         raise FitError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}")
     if loss not in LOSSES:
@@ -421,6 +511,22 @@ def fit_materials(
     stages = [Stage() if s is None else Stage.parse(s) if isinstance(s, str) else s for s in (schedule or [None])]
     if not stages:
         raise FitError("schedule: give at least one stage")
+    auto = sampling == "auto"
+    why = "spp / sss_samples not set for the fit" if auto else "sampling='scene'"
+    if auto and rungs is not None and rungs[0].spp is not None:
+        auto, why = False, f"the model rung {rungs[0].model}:{rungs[0].spp} sets the spp"
+    if auto and len(stages) == 1 and stages[0].spp is None and stages[0].sss_samples is None:
+        stages = [stages[0], Stage(stages[0].downsample, max_steps=stages[0].max_steps)]
+        runs_appended = True
+    else:
+        runs_appended = False
+    if budget is None and auto:
+        budget = AUTO_BUDGET
+    report = SamplingReport("auto" if auto else "scene", why, float(render_noise), budget)
+    chosen_stage: set[int] = set()
+    unit_cost = None  # seconds of one residual + Jacobian evaluation per camera sample per full-resolution pixel... x k^2 / spp
+    compile_s = 0.0  # the first solve's time beyond its evaluations: compiling a new setting
+    budget_stop = False
 
     y = initial_params(scenes[0], names, len(tgts), fit_exposure and nz is None, init) if _start is None else _start
     if nz is not None and _start is None:
@@ -435,6 +541,23 @@ def fit_materials(
         si, rnd = runs[i_run]
         stage = stages[si]
         i_run += 1
+        run_max_steps = stage.max_steps or max_steps
+        if budget is not None and i_run > 1 and unit_cost is not None:
+            spp_s = stage.spp or scenes[0].settings.spp
+            per_eval = unit_cost * spp_s / stage.downsample ** 2
+            new_setting = rnd == 0  # a new stage compiles its setting
+            left = budget - (time.perf_counter() - t_start) - (jacobian_keys + 1) * per_eval \
+                - (compile_s if new_setting else 0.0)
+            fit_steps = int(left // per_eval) - 1  # the start's evaluation, then one per step
+            what = f"stage {si}" + (f" round {rnd}" if rnd else "")
+            if fit_steps < 1:
+                report.notes.append(f"budget: {what} and what follows skipped ({max(left, 0):.0f} s left after "
+                                    f"reserving the standard errors' evaluations, {per_eval:.1f} s per evaluation)")
+                budget_stop = True
+                break
+            if fit_steps < run_max_steps:
+                report.notes.append(f"budget: {what} capped at {fit_steps} steps (of {run_max_steps})")
+                run_max_steps = fit_steps
         s_scenes, s_tgts, s_masks = _stage_inputs(scenes, tgts, masks, stage, tnames)
         s_scenes = _freeze_sampling(s_scenes, y, names)
         args = _make_args(s_scenes, keys, s_tgts, s_masks, names, fit_exposure, nz)
@@ -451,7 +574,7 @@ def fit_materials(
             rec = _Recorder(progress)
             _RECORDERS.append(rec)
             try:
-                value, result, nsteps, res, jac = _solve_minimise(sol_obj, y, args, stage.max_steps or max_steps,
+                value, result, nsteps, res, jac = _solve_minimise(sol_obj, y, args, run_max_steps,
                                                                    loss, float(loss_scale))
                 jax.block_until_ready((value, res, jac))
                 jax.effects_barrier()
@@ -478,7 +601,7 @@ def fit_materials(
                 if progress is not None:
                     progress(len(stamps), info.loss, info.current)
 
-            out = lm_solve(sol_obj, y, args, max_steps=stage.max_steps or max_steps, rtol=rtol, atol=atol,
+            out = lm_solve(sol_obj, y, args, max_steps=run_max_steps, rtol=rtol, atol=atol,
                            noise_tol=noise_tol, n_informative=n_informative, on_step=on_step_host)
             value, res, jac = out.value, out.residual, out.jacobian
             final_loss = 0.5 * float(res @ res)
@@ -503,6 +626,23 @@ def fit_materials(
                                sc0.settings.sss_samples, int(nsteps), msg, ok, final_loss, elapsed, rnd, stop,
                                "+".join(scene_models(sc0, names))))
         last = (args, res, np.asarray(jac, np.float64), imgs, s_tgts, s_masks, step_time, ok, msg)
+        per_eval = step_time if np.isfinite(step_time) else elapsed / (int(nsteps) + 1)
+        if unit_cost is None:
+            compile_s = max(elapsed - (int(nsteps) + 1) * per_eval, 0.0)
+        unit_cost = per_eval * stage.downsample ** 2 / sc0.settings.spp
+        report.rows.append(SolveRow(len(infos) - 1, stage.downsample, sc0.settings.spp, sc0.settings.sss_samples,
+                                    report.predicted.get(si, float("nan")), "predicted" if si in report.predicted else "",
+                                    elapsed, time.perf_counter() - t_start, si in chosen_stage))
+        if auto and i_run == 1 and len(stages) > 1:
+            unit_cost = _choose_sampling(stages, chosen_stage, report, y, args, res, jac, used_s, s_masks, stage,
+                                         sc0.settings.spp, int(nsteps) + 1, target_noise, render_noise, budget,
+                                         time.perf_counter() - t_start, compile_s, resample,
+                                         jacobian_keys) or unit_cost
+            if runs_appended and stages[1] == dataclasses.replace(stages[0], spp=stages[1].spp) \
+                    and stages[1].spp == sc0.settings.spp:
+                # the appended stage is the first one again: its re-freezing rounds instead
+                del stages[1]
+                runs = [r for r in runs if r[0] != 1]
         # the last stage again, with the sampling frozen at the new solution, until the
         # solution stops moving (`resample_tol`, in log units) or `resample` rounds are spent
         change = float(np.max(np.abs(np.asarray(ravel_pytree(y)[0]) - np.asarray(ravel_pytree(y_before)[0]))))
@@ -517,8 +657,13 @@ def fit_materials(
     # not fitted exactly (a background pixel that the model reproduces whatever the
     # parameters adds no degree of freedom to the residual variance)
     informative = used & (np.any(jac != 0, axis=1) | (res != 0))
-    cov, budget = estimate_uncertainty(y, args, res, jac, informative, s_masks, keys=jacobian_keys,
+    cov, errors = estimate_uncertainty(y, args, res, jac, informative, s_masks, keys=jacobian_keys,
                                        target_noise=target_noise)
+    if jacobian_keys > 0 and errors.target > 0 and report.rows:
+        report.rows[-1].ratio, report.rows[-1].ratio_source = float(np.sqrt(errors.render / errors.target)), "measured"
+    report.total_s = time.perf_counter() - t_start
+    if budget_stop or (budget is not None and report.total_s > budget):
+        report.notes.append(f"budget: {report.total_s:.0f} s spent of {budget:.0f} s")
     se = np.sqrt(np.maximum(np.diag(cov), 0))
     pnames = nz.param_names(names) if nz is not None else param_names(names, len(tgts) if fit_exposure else 0)
     idx = {n: i for i, n in enumerate(pnames)}
@@ -555,6 +700,7 @@ def fit_materials(
         success=ok, result=msg, num_steps=int(sum(i.num_steps for i in infos)), stages=tuple(infos),
         covariance=cov, param_names=tuple(pnames), images=images, targets=tuple(np.asarray(t, np.float32) for t in s_tgts),
         masks=tuple(s_masks), rel_rmse=rel, time_s=time.perf_counter() - t_start, step_time_s=step_time,
-        solver=solver, loss=loss, scene=fitted_scene, budget=budget, steps=tuple(all_steps),
+        solver=solver, loss=loss, scene=fitted_scene, budget=errors, steps=tuple(all_steps),
+        sampling=report,
         undetermined=float(undetermined), params=y, model="+".join(scene_models(scenes[0], names)), **photo,
     )

@@ -68,6 +68,14 @@ def register(sub) -> None:
     g.add_argument("--undetermined", metavar="X",
                    help="relative standard error above which a direction of the log-parameters is reported "
                         "undetermined (default 0.3 = 30%%)")
+    g = p.add_argument_group("sampling and time budget (docs/fitting.md, \"The fitter chooses its sampling\")")
+    g.add_argument("--budget", metavar="SECONDS",
+                   help="wall time for the whole fit, compilation included (> 0): caps the chosen samples, the steps "
+                        "and the re-freezing rounds (default 600 when the fitter chooses the sampling, else none)")
+    g.add_argument("--render-noise", metavar="X",
+                   help="the fitter raises spp per stage until the render's noise per residual is X times the "
+                        "target's in the last stage (default 0.5); it chooses the sampling unless --spp, "
+                        "--sss-samples, a --schedule stage's SPP/SSS or a --models rung's :SPP is given")
     p.add_argument("-o", "--output", required=True, help="fitted materials as TOML ([materials.NAME] tables)")
     p.add_argument("--report", metavar="DIR", help="write side_by_side.png, loss.png, summary.json/.txt, fit_T.exr here")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-step progress")
@@ -199,7 +207,32 @@ def fitter_keywords(args) -> dict:
         value = _number(flag, getattr(args, key), integer=integer, positive=positive)
         if value is not None:
             out[key] = value
+    out["sampling"], why = sampling_mode(args)
+    for flag, key in (("--budget", "budget"), ("--render-noise", "render_noise")):
+        value = _number(flag, getattr(args, key, None), positive=True)
+        if value is not None:
+            out[key] = value
+    if out["sampling"] == "scene" and "render_noise" in out:
+        raise UsageError(f"--render-noise sets the goal of the sampling the fitter chooses, but {why} sets it: "
+                         f"give one of the two")
     return out
+
+
+def sampling_mode(args) -> tuple[str, str]:
+    """("auto", "") when the fit's samples are not set on the command line, else
+    ("scene", the flag that sets them)."""
+    if getattr(args, "spp", None) is not None:
+        return "scene", "--spp"
+    if getattr(args, "sss_samples", None) is not None:
+        return "scene", "--sss-samples"
+    for st in (args.schedule or "").split(","):
+        parts = st.strip().split(":")
+        if len(parts) >= 2 and any(p.strip() for p in parts[1:3]):
+            return "scene", f"--schedule stage {st.strip()!r}"
+    for m in (args.models or "").split(","):
+        if ":" in m:
+            return "scene", f"--models rung {m.strip()!r}"
+    return "auto", ""
 def _image_size(path: str, flag: str) -> tuple[int, int]:
     """(width, height) of an image file, read from its header (no JAX)."""
     import OpenImageIO as oiio

@@ -543,7 +543,7 @@ def test_cli_fit_writes_a_loadable_toml_and_the_report(milk12, skim_target12, tm
     write_image(target, skim_target12)
     out, rep = str(tmp_path / "fitted.toml"), str(tmp_path / "report")
     rc = cli_main(["fit", milk12, "--target", target, "--material", "milk", "-o", out, "--report", rep, "-q",
-                   "--max-steps", str(FAST_STEPS)])
+                   "--max-steps", str(FAST_STEPS), "--spp", "4"])  # the scene's: the fitter does not choose
     text = capsys.readouterr().out
     assert rc == 0
     assert "sigma_a" in text and "+-" in text and "fit took" in text

@@ -318,7 +318,7 @@ def test_cli_fits_the_nuisances_of_a_photograph(photo, milk12, tmp_path, capsys)
     path = str(tmp_path / "photo.exr")
     render.write_image(path, target)
     out, rep = str(tmp_path / "fitted.toml"), str(tmp_path / "report")
-    rc = cli_main(["fit", milk12, "--target", path, "--material", "milk", "-o", out, "-q", "--resample", "0",
+    rc = cli_main(["fit", milk12, "--target", path, "--material", "milk", "-o", out, "-q", "--resample", "0", "--spp", "4",
                    "--fit-exposure", "--fit-white-balance", "--fit-light-scale", "--mask-object", "--report", rep])
     text = capsys.readouterr().out
     assert rc == 0

@@ -175,7 +175,7 @@ def test_ladder_from_the_command_line(scene_file, tmp_path, capsys):
     write_image(tpath, _crime_target(scene))
     out, rep = tmp_path / "fitted.toml", tmp_path / "report"
     rc = main(["fit", scene_file, "--target", tpath, "--material", "m", "--models", "dipole,random_walk",
-               "--max-steps", "15", "--resample", "0", "--jacobian-keys", "1", "-o", str(out), "--report", str(rep),
+               "--max-steps", "15", "--resample", "0", "--jacobian-keys", "1", "--spp", "8", "-o", str(out), "--report", str(rep),
                "-q"])
     printed = capsys.readouterr().out
     assert rc == 0
