@@ -200,3 +200,50 @@ class SamplingReport:
                 "solves": [dataclasses.asdict(r) for r in self.rows], "notes": list(self.notes),
                 "predicted": {str(k): v for k, v in self.predicted.items()},
                 "total_s": self.total_s}
+
+
+def measure_noise(value, args, r0, used, masks, keys: int = MEASURE_KEYS):
+    """(render variance per residual at the fit's setting, target variance per residual,
+    number of informative residuals, seconds per evaluation) at `value`, from the fit's
+    residuals `r0` and those at `keys` other keys (`fit._uncertainty`'s keys and its
+    neighbour-difference estimator `_white_variance`, the one place it lives).
+
+    The target's variance is the neighbour-difference variance of the mean residual less
+    the render noise left in it, that noise measured over the same neighbour pairs: the
+    spread of each key's residual about the mean, put through the same estimator. (A
+    global mean of the render's variance would weigh pixels with few informative
+    neighbours - the silhouette, where the render's noise is largest - more than the
+    pairs do, and push the estimate below zero.)"""
+    import time
+
+    import equinox as eqx
+    import numpy as np
+
+    from ._lm import residuals_and_jacobian
+    from ._uncertainty import _other_keys
+
+    Rs = [np.asarray(r0, np.float64)]
+    t0 = time.perf_counter()
+    for k in range(keys):
+        a = eqx.tree_at(lambda x: x.keys, args, _other_keys(args.keys, k))
+        r, _ = residuals_and_jacobian(value, a)
+        Rs.append(np.asarray(r, np.float64))
+    eval_s = (time.perf_counter() - t0) / keys
+    render_var, target_var = noise_from_keys(np.stack(Rs), [t.shape[:2] for t in args.targets], masks, used)
+    return render_var, target_var, int(used.sum()), eval_s
+
+
+def noise_from_keys(R, shapes, masks, used) -> tuple[float, float]:
+    """(render variance per informative residual, target variance per residual) from
+    residuals `R` (K, N) at K >= 2 keys (`measure_noise`)."""
+    import numpy as np
+
+    from ._uncertainty import _white_variance
+
+    K1 = R.shape[0]
+    n = int(used.sum())
+    render_var = float((np.var(R, axis=0, ddof=1) * used).sum() / max(n, 1))
+    rbar = R.mean(axis=0)
+    white, _ = _white_variance(rbar, shapes, masks, used)
+    pair_render = sum(_white_variance(R[k] - rbar, shapes, masks, used)[0] for k in range(K1)) / (K1 - 1)
+    return render_var, max(white - pair_render / K1, 0.0)

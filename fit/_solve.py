@@ -45,8 +45,8 @@ from ._uncertainty import estimate as estimate_uncertainty
 from ._determination import UNDETERMINED
 from ._ladder import check_solver, parse_models, scene_models, with_model
 from ._result import FitResult, MaterialFit, StageInfo
-from ._sampling import (AUTO_BUDGET, MEASURE_KEYS, RENDER_NOISE, SamplingReport, SolveRow, check_options, choose_spp,
-                        target_noise_detected)
+from ._sampling import (AUTO_BUDGET, RENDER_NOISE, SamplingReport, SolveRow, check_options, choose_spp,
+                        measure_noise, target_noise_detected)
 from ._targets import check_mask, check_target, read_mask, read_target
 
 SOLVERS = ("lm", "gn", "bfgs")
@@ -249,32 +249,29 @@ def _choose_sampling(stages, chosen_stage, report, y, args, res, jac, used_s, s_
         report.notes.append(f"budget: {elapsed:.0f} s of {budget:.0f} s spent by the first solve: no noise measured, "
                             f"the later stages keep the scene's samples")
         return None
+    t_measure = time.perf_counter()
     informative = used_s & (np.any(np.asarray(jac) != 0, axis=1) | (np.asarray(res) != 0))
-    t0 = time.perf_counter()
-    _, noise = estimate_uncertainty(y, args, res, jac, informative, s_masks, keys=MEASURE_KEYS,
-                                    target_noise=target_noise)
-    eval_s = (time.perf_counter() - t0) / MEASURE_KEYS
+    render_var, target_var, n_used, eval_s = measure_noise(y, args, res, informative, s_masks)
     k0 = stage0.downsample
-    render_var = float(noise.render)
     if target_noise is not None:
         vt_full, report.target_source = float(target_noise) ** 2, "given"
     else:
-        vt_full = float(noise.target) * k0 ** 2
+        vt_full = target_var * k0 ** 2
         report.target_source = (f"estimated at the first solve's solution from pixel-to-pixel differences"
                                 + (f", at 1/{k0} resolution x {k0}" if k0 > 1 else ""))
     report.target_noise = float(np.sqrt(vt_full))
     if report.rows:
         report.rows[-1].ratio = float(np.sqrt(render_var / (vt_full / k0 ** 2))) if vt_full > 0 else float("inf")
         report.rows[-1].ratio_source = "measured"
-    if target_noise is None and not target_noise_detected(float(noise.target), render_var, int(informative.sum())):
-        report.notes.append(f"the target's noise ({100 * np.sqrt(max(noise.target, 0)):.2g}% per residual, estimated) "
+    if target_noise is None and not target_noise_detected(target_var, render_var, n_used):
+        report.notes.append(f"the target's noise ({100 * np.sqrt(target_var):.2g}% per residual, estimated) "
                             f"is not measurably above 0 next to the render's ({100 * np.sqrt(render_var):.2g}%): a "
                             f"noise-free target, or one whose noise is too small to tell; the scene's {spp0} spp kept "
                             f"(give target_noise / --target-noise to set the goal)")
         for i in later:
             stages[i] = dataclasses.replace(stages[i], spp=spp0)
         return eval_s * k0 ** 2 / spp0
-    left = None if budget is None else budget - elapsed - MEASURE_KEYS * eval_s
+    left = None if budget is None else budget - elapsed - (time.perf_counter() - t_measure)
     n_solve = max(3, -(-evals0 // 2))  # a later solve starts nearer the solution
     # intermediate stages first, each at most an equal share of what is left; the last gets the rest
     for i in later:

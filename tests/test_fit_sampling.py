@@ -113,6 +113,38 @@ def test_target_noise_detection_against_simulated_noise():
     assert not target_noise_detected(0.0, 0.0, 0) and not target_noise_detected(float("nan"), 0.1, 100)
 
 
+def test_target_noise_estimate_is_unbiased_where_the_render_noise_is_not_uniform():
+    """A disc of informative pixels whose rim has 25x the render variance of its inside
+    (the silhouette of a sphere): `noise_from_keys` recovers the target's variance within
+    4 standard errors of its mean over 40 draws, where subtracting the global mean of the
+    render's variance (as if every residual had as many neighbours) comes out low."""
+    from fit._sampling import noise_from_keys
+    from fit._uncertainty import _white_variance
+
+    rng = np.random.default_rng(1)
+    h = w = 24
+    yy, xx = np.mgrid[:h, :w]
+    rad = np.hypot(yy - 11.5, xx - 11.5)
+    disc = rad < 10
+    rim = disc & (rad >= 8.5)
+    mask = np.ones((h, w), bool)
+    used = np.repeat(disc.ravel(), 3)
+    ve = np.repeat(np.where(rim, 0.25, 0.01).ravel(), 3)
+    vt, K = 0.004, 5
+    ours, naive = [], []
+    for _ in range(40):
+        t = rng.normal(0, math.sqrt(vt), used.size)
+        R = (t + rng.normal(0, 1, (K, used.size)) * np.sqrt(ve)) * used
+        rv, tv = noise_from_keys(R, [(h, w)], [mask], used)
+        ours.append(tv)
+        white, _ = _white_variance(R.mean(axis=0), [(h, w)], [mask], used)
+        naive.append(white - rv / K)
+    ours, naive = np.array(ours), np.array(naive)
+    se = ours.std(ddof=1) / math.sqrt(len(ours))
+    assert abs(ours.mean() - vt) < 4 * se, (ours.mean(), se)
+    assert naive.mean() < vt - 4 * naive.std(ddof=1) / math.sqrt(len(naive)), naive.mean()
+
+
 # --- bad input ------------------------------------------------------------------------------
 
 
