@@ -125,6 +125,10 @@ def choose_spp(spp0: int, render_var: float, target_var: float, goal: float, eva
                   needed)
 
 
+CLIP = 20.0
+"""Residuals are clipped at this many robust standard deviations of the render's noise
+about their median over the keys before the noise is measured (`noise_from_keys`)."""
+
 MEASURE_KEYS = 4
 """Other keys at which the first solve's solution is evaluated to measure the noise."""
 
@@ -235,13 +239,25 @@ def measure_noise(value, args, r0, used, masks, keys: int = MEASURE_KEYS):
 
 def noise_from_keys(R, shapes, masks, used) -> tuple[float, float]:
     """(render variance per informative residual, target variance per residual) from
-    residuals `R` (K, N) at K >= 2 keys (`measure_noise`)."""
+    residuals `R` (K, N) at K >= 2 keys (`measure_noise`), fireflies clipped (`CLIP`):
+    the typical noise, which the samples per pixel are chosen for."""
     import numpy as np
 
     from ._uncertainty import _white_variance
 
     K1 = R.shape[0]
     n = int(used.sum())
+    # fireflies (a few samples of the sphere light's highlight carrying most of a pixel's
+    # value) make the render's noise heavy-tailed: one in one key outweighs the rest of
+    # the image in a mean of squares. Each residual is clipped about its median over the
+    # keys at CLIP robust standard deviations of the render's noise (1.4826 x the median
+    # absolute deviation from the per-residual mean, corrected for the mean's share)
+    med = np.median(R, axis=0)
+    dev = np.abs(R - R.mean(axis=0))[:, used]
+    if dev.size:
+        s = 1.4826 * float(np.median(dev)) * np.sqrt(K1 / (K1 - 1))
+        if s > 0:
+            R = med + np.clip(R - med, -CLIP * s, CLIP * s)
     render_var = float((np.var(R, axis=0, ddof=1) * used).sum() / max(n, 1))
     rbar = R.mean(axis=0)
     white, _ = _white_variance(rbar, shapes, masks, used)
