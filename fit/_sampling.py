@@ -10,9 +10,9 @@ user set the sampling for the fit (`sampling="scene"`; on the command line `--sp
 1. solves a first stage at the scene's samples (coarse in samples; a `schedule` adds
    coarse stages in resolution, the first of them at the scene's samples);
 2. at that stage's solution measures, with `MEASURE_KEYS` (4) more keys, the render's
-   noise variance per residual v_e and the target's v_t (`fit._uncertainty.estimate`:
-   the neighbour-difference estimate of the target's noise lives there only), or takes
-   v_t from `target_noise`;
+   noise variance per residual v_e and the target's v_t (`measure_noise`, through
+   `fit._uncertainty`'s neighbour-difference estimator, which lives there only), or
+   takes v_t from `target_noise`;
 3. for each later stage predicts v_e(spp) = v_e(spp0) spp0 / spp (camera samples are
    independent: exact in expectation) and v_t(k) = v_t(k0) k0^2 / k^2 (a target's noise
    is independent per pixel, so a k x k block average divides its variance by k^2; the

@@ -145,6 +145,25 @@ def test_target_noise_estimate_is_unbiased_where_the_render_noise_is_not_uniform
     assert naive.mean() < vt - 4 * naive.std(ddof=1) / math.sqrt(len(naive)), naive.mean()
 
 
+def test_fireflies_do_not_hide_the_targets_noise():
+    """Gaussian render noise (variance 0.04) and target noise (0.004) on 24x24x3
+    residuals at 5 keys, plus 5 fireflies of 1000x the render's standard deviation in
+    one key: the target's variance within 25%, the render's within 15% plus what the
+    clipped fireflies leave (each at CLIP robust standard deviations: (CLIP sigma)^2 / K
+    of sample variance); without clipping the render's variance comes out ~580x too large
+    and the target's at 0."""
+    from fit._sampling import CLIP, noise_from_keys
+
+    rng = np.random.default_rng(2)
+    n, K = 24 * 24 * 3, 5
+    t = rng.normal(0, math.sqrt(0.004), n)
+    R = t + rng.normal(0, 0.2, (K, n))
+    R[1, rng.choice(n, 5, replace=False)] += 200.0
+    rv, tv = noise_from_keys(R, [(24, 24)], [np.ones((24, 24), bool)], np.ones(n, bool))
+    left = 5 * (CLIP * 0.2) ** 2 / K / n
+    assert 0.85 * 0.04 < rv < 1.15 * 0.04 + left and abs(tv / 0.004 - 1) < 0.25, (rv, tv, left)
+
+
 # --- bad input ------------------------------------------------------------------------------
 
 
