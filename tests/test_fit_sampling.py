@@ -301,15 +301,16 @@ def test_a_spent_budget_stops_the_fit_and_says_so(tiny):
 
 @pytest.mark.slow
 def test_auto_sampling_lands_within_three_standard_errors_or_says_undetermined():
-    """benchmarks/fit_sampling.py's case at 16x16 (4 spp x 8 sss x 1 light sample, target
-    64 spp), two target/fit seeds, the defaults with sampling="auto": every coefficient
+    """benchmarks/fit_sampling.py's case at 24x24 (4 spp x 8 sss x 1 light sample, target
+    64 spp; at 16x16 the target's noise is not measurably above 0 and nothing is
+    chosen), two target/fit seeds, the defaults with sampling="auto": every coefficient
     within 3 standard errors of the truth, or named in a direction the summary reports
     undetermined; and the fitter raised the spp of the last stage."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     from fit_sampling import run_case
 
     for seed in (1, 2):
-        res, z, _ = run_case(16, 64, seed, 1000 + seed, spp=4, sss=8, light_samples=1)
+        res, z, _ = run_case(24, 64, seed, 1000 + seed, spp=4, sss=8, light_samples=1)
         names = [f"milk sigma_{k} {c}" for k in "as" for c in "RGB"]
         und = " ".join(d for _, d in res.undetermined_directions())
         print(seed, np.round(z, 2), [(r.spp, r.ratio) for r in res.sampling.rows], und)
