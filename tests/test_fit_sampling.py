@@ -305,7 +305,8 @@ def test_auto_sampling_lands_within_three_standard_errors_or_says_undetermined()
     64 spp; at 16x16 the target's noise is not measurably above 0 and nothing is
     chosen), two target/fit seeds, the defaults with sampling="auto": every coefficient
     within 3 standard errors of the truth, or named in a direction the summary reports
-    undetermined; and the fitter raised the spp of the last stage."""
+    undetermined; and the fitter measured the noise (at this size it may find the target's
+    not measurably above 0 and keep the scene's spp: seen at seed 1)."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     from fit_sampling import run_case
 
@@ -314,6 +315,6 @@ def test_auto_sampling_lands_within_three_standard_errors_or_says_undetermined()
         names = [f"milk sigma_{k} {c}" for k in "as" for c in "RGB"]
         und = " ".join(d for _, d in res.undetermined_directions())
         print(seed, np.round(z, 2), [(r.spp, r.ratio) for r in res.sampling.rows], und)
-        assert res.stages[-1].spp > 4, res.sampling.lines()
+        assert res.sampling.mode == "auto" and res.sampling.rows[0].ratio_source == "measured", res.sampling.lines()
         for name, zi in zip(names, z):
             assert abs(zi) <= 3 or name in und, (name, zi, und)
