@@ -29,7 +29,8 @@ _NAMES = {
     "_table": ("ALBEDO_THRESHOLD", "PresetRow", "preset_table", "preset_units"),
     "_profile": ("DipoleCoefficients", "dipole_coefficients", "profile", "total_diffuse_reflectance"),
     "_sampling": (
-        "RADIUS_CDF_MAX", "max_radius", "radius_cdf", "radius_pdf", "sample_radius", "truncated_diffuse_reflectance",
+        "RADIUS_CDF_MAX", "DipoleSampler", "dipole_radius_pdf_rows", "dipole_sample_radius_rows", "dipole_sampler",
+        "max_radius", "radius_cdf", "radius_pdf", "sample_radius", "truncated_diffuse_reflectance",
     ),
     "_single": (
         "henyey_greenstein", "refracted_exit_distance", "sample_henyey_greenstein", "sample_scatter_distance",

@@ -112,6 +112,25 @@ def _truncation(c: DipoleCoefficients) -> _Truncation:
     )
 
 
+DipoleSampler = _Truncation
+"""What radius sampling needs of one material (its dipole coefficients, truncation radius
+r_max and truncated masses): `dipole_sampler`, once per shading point."""
+
+
+def dipole_sampler(
+    sigma_a: Float[ArrayLike, "3"],
+    sigma_s: Float[ArrayLike, "3"],
+    g: Float[ArrayLike, "3"],
+    eta: Float[ArrayLike, ""],
+    *,
+    fdr: str = "exact",
+) -> DipoleSampler:
+    """The material's `DipoleSampler` (``.r_max`` is `max_radius`), for
+    `dipole_sample_radius_rows` and `dipole_radius_pdf_rows`: `sample_radius` and
+    `radius_pdf` without recomputing the coefficients at every call."""
+    return _truncation(dipole_coefficients(sigma_a, sigma_s, g, eta, fdr=fdr))
+
+
 def max_radius(
     sigma_a: Float[ArrayLike, "3"],
     sigma_s: Float[ArrayLike, "3"],
@@ -168,7 +187,13 @@ def sample_radius(
     **Returns:** radii r_c in [0, r_max,c] [mm], one per channel.
     """
     xi1, xi2, sigma_a, sigma_s, g, eta = as_float(xi1, xi2, sigma_a, sigma_s, g, eta)
-    t = _truncation(dipole_coefficients(sigma_a, sigma_s, g, eta, fdr=fdr))
+    return dipole_sample_radius_rows(xi1, xi2, dipole_sampler(sigma_a, sigma_s, g, eta, fdr=fdr))
+
+
+def dipole_sample_radius_rows(xi1: Float[ArrayLike, ""], xi2: Float[ArrayLike, ""], t: DipoleSampler) -> Float[Array, "3"]:
+    """`sample_radius` from a material's `dipole_sampler` (computed once per shading
+    point, shared by every sample and pdf evaluation there)."""
+    xi1, xi2, _ = as_float(xi1, xi2, t.r_max)
     c = t.c
     real = xi1 * (t.mass_r + t.mass_v) < t.mass_r
     z = jnp.where(real, c.z_r, c.z_v)
@@ -207,7 +232,12 @@ def radius_pdf(
     **Returns:** p_c(r) [1/mm^2] per channel.
     """
     r, sigma_a, sigma_s, g, eta = as_float(r, sigma_a, sigma_s, g, eta)
-    t = _truncation(dipole_coefficients(sigma_a, sigma_s, g, eta, fdr=fdr))
+    return dipole_radius_pdf_rows(r, dipole_sampler(sigma_a, sigma_s, g, eta, fdr=fdr))
+
+
+def dipole_radius_pdf_rows(r: Float[ArrayLike, ""], t: DipoleSampler) -> Float[Array, "3"]:
+    """`radius_pdf` from a material's `dipole_sampler`."""
+    r, _ = as_float(r, t.r_max)
     c = t.c
     d_r = jnp.sqrt(r * r + c.z_r * c.z_r)
     d_v = jnp.sqrt(r * r + c.z_v * c.z_v)

@@ -123,9 +123,9 @@ class RadiusSampler(NamedTuple):
 
 
 def dipole_sampler(coeffs_sg) -> RadiusSampler:
-    sa, ss, g, eta = coeffs_sg
-    return RadiusSampler(lambda u0, u1: dipole.sample_radius(u0, u1, sa, ss, g, eta),
-                         dipole.max_radius(sa, ss, g, eta), lambda r: dipole.radius_pdf(r, sa, ss, g, eta))
+    smp = dipole.dipole_sampler(*coeffs_sg)  # once per shading point
+    return RadiusSampler(lambda u0, u1: dipole.dipole_sample_radius_rows(u0, u1, smp), smp.r_max,
+                         lambda r: dipole.dipole_radius_pdf_rows(r, smp))
 
 
 def pbd_sampler(coeffs_sg, table) -> RadiusSampler:
@@ -166,11 +166,16 @@ def _probe(scene: Scene, x_o, n_o, slot, u, sampler: RadiusSampler, mm):
     x_i = start + t * vz
     n_i = slot_normal(scene, x_i, slot, part)
     d = (x_i - x_o) * mm
-    pdf = 0.0
-    for axis, pa in zip((n_o, s_ax, t_ax), _AXIS_P):
+    axes = (n_o, s_ax, t_ax)
+
+    def axis_pdf(axis):  # one traced body for the three axes
         along = dot(d, axis)
         r_a = jnp.sqrt(jnp.maximum(dot(d, d) - along * along, 0))
-        pc = sampler.pdf(r_a)
+        return sampler.pdf(r_a)
+
+    pcs = jax.vmap(axis_pdf)(jnp.stack(axes))
+    pdf = 0.0
+    for axis, pa, pc in zip(axes, _AXIS_P, pcs):
         pdf = pdf + pa * jnp.mean(pc) * jnp.abs(dot(n_i, axis))
     valid = (n_found > 0) & (r < r_max) & (pdf > 0)
     pdf = jnp.where(valid, pdf / jnp.where(n_found > 0, n_found, 1.0), 1.0)
