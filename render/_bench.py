@@ -186,10 +186,11 @@ def compile_render(scene, key=None, **render_kwargs) -> CompiledRender:
     import equinox as eqx
     import jax.numpy as jnp
 
-    from ._integrator import render
+    from ._integrator import compiler_options, render
 
     jnp.zeros(()).block_until_ready()  # backend start-up is not compile time
-    fn = eqx.filter_jit(lambda sc, k: render(sc, k, **render_kwargs))
+    # the outer jit's options are the program's: the render's own (_integrator.COMPILER_OPTIONS)
+    fn = eqx.filter_jit(lambda sc, k: render(sc, k, **render_kwargs), compiler_options=compiler_options() or None)
     key = _key(scene, key)
     t0 = time.perf_counter()
     lowered = fn.lower(scene, key)

@@ -117,7 +117,9 @@ class BlockRender:
         t0 = time.perf_counter()
         start = jnp.zeros((), jnp.uint32)
         n, ppc, nb = self.n_devices, self.ppc, self.nb
-        fn = eqx.filter_jit(lambda sc, k, st: _block(sc, k, st, aovs, n, ppc, nb))
+        from ._integrator import compiler_options
+
+        fn = eqx.filter_jit(lambda sc, k, st: _block(sc, k, st, aovs, n, ppc, nb), compiler_options=compiler_options() or None)
         self._lowered = fn.lower(scene, self.key, start)
         self.lower_seconds = time.perf_counter() - t0
         self._compiled = None

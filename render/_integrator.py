@@ -518,9 +518,42 @@ def _progress(i, n):
 
 TRACES = 0  # how many times `_render` was traced (tests assert no recompilation)
 
+COMPILER_OPTIONS = {"cpu": {"xla_cpu_use_fusion_emitters": False}}
+"""XLA options of the render program, per backend. On the CPU, XLA's older elemental
+fusion emitters instead of its MLIR fusion emitters: the same image bit for bit, about
+half the compile time, the same render time (docs/benchmarks.md "Compile time",
+`python benchmarks/compile_time.py`). A program that calls `render` inside its own
+`jax.jit` compiles with that jit's options: pass `compiler_options()` to it."""
 
-@eqx.filter_jit
+
+def compiler_options(backend: str | None = None) -> dict:
+    """The XLA compiler options of the render program on `backend` (default
+    `jax.default_backend()`), for ``jax.jit(..., compiler_options=...)``."""
+    return dict(COMPILER_OPTIONS.get(jax.default_backend() if backend is None else backend, {}))
+
+
+_JITS: dict = {}
+
+
 def _render(scene: Scene, key, progress: bool, aovs: bool, n_devices: int):
+    """`_render_program`, jitted: with the backend's `compiler_options` where this is the
+    top-level computation (JAX takes compiler options there only), without them inside
+    another transformation (`jax.grad`, an outer `jax.jit`: its options apply)."""
+    nested = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((scene, key)))
+    backend = None if nested else jax.default_backend()
+    if backend not in _JITS:
+        _JITS[backend] = eqx.filter_jit(_render_program, compiler_options=(compiler_options(backend) or None) if backend else None)
+    try:
+        return _JITS[backend](scene, key, progress, aovs, n_devices)
+    except Exception as e:  # an XLA without these options: compile without them
+        if backend is None or "No such compile option" not in str(e):
+            raise
+        COMPILER_OPTIONS.pop(backend, None)
+        _JITS[backend] = _JITS.setdefault(None, eqx.filter_jit(_render_program))
+        return _JITS[backend](scene, key, progress, aovs, n_devices)
+
+
+def _render_program(scene: Scene, key, progress: bool, aovs: bool, n_devices: int):
     global TRACES
     TRACES += 1
     from ._pbd import attach_tables
