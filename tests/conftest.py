@@ -6,7 +6,7 @@ import os
 os.environ.setdefault("GLASSMILK_NO_CACHE", "1")
 # every program of the test process compiled as the renderer compiles its own on the CPU
 # (render._integrator.COMPILER_OPTIONS; also the ones inside jax.grad and fit's jits, which
-# take an outer jit's options): the same images, about half the compile time
+# take an outer jit's options): the same images, less compile time
 if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
 

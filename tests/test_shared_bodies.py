@@ -152,7 +152,7 @@ def _image_with_fusion_emitters(scene, key, on: bool):
 @pytest.mark.parametrize("name", ["glass_sphere", pytest.param("milk_sphere", marks=pytest.mark.slow)])
 def test_the_render_compiler_options_give_the_same_image_bit_for_bit(name):
     """The CPU render program's compiler options (`_integrator.COMPILER_OPTIONS`: XLA's
-    elemental fusion emitters, compiled in about half the time) against XLA's default
+    elemental fusion emitters, which compile faster) against XLA's default
     MLIR fusion emitters: the same image, bit for bit (same key)."""
     if jax.default_backend() != "cpu":
         pytest.skip("CPU compiler options")
