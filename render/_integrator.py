@@ -545,12 +545,17 @@ def _render(scene: Scene, key, progress: bool, aovs: bool, n_devices: int):
         _JITS[backend] = eqx.filter_jit(_render_program, compiler_options=(compiler_options(backend) or None) if backend else None)
     try:
         return _JITS[backend](scene, key, progress, aovs, n_devices)
-    except Exception as e:  # an XLA without these options: compile without them
-        if backend is None or "No such compile option" not in str(e):
+    except Exception as e:
+        if backend is None:
             raise
-        COMPILER_OPTIONS.pop(backend, None)
-        _JITS[backend] = _JITS.setdefault(None, eqx.filter_jit(_render_program))
-        return _JITS[backend](scene, key, progress, aovs, n_devices)
+        plain = _JITS.setdefault(None, eqx.filter_jit(_render_program))
+        if "top-level" in str(e):  # inside a transformation that holds no tracer of ours
+            return plain(scene, key, progress, aovs, n_devices)
+        if "No such compile option" not in str(e):
+            raise
+        COMPILER_OPTIONS.pop(backend, None)  # an XLA without these options: compile without them
+        _JITS[backend] = plain
+        return plain(scene, key, progress, aovs, n_devices)
 
 
 def _render_program(scene: Scene, key, progress: bool, aovs: bool, n_devices: int):
