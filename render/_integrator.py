@@ -520,7 +520,8 @@ TRACES = 0  # how many times `_render` was traced (tests assert no recompilation
 
 COMPILER_OPTIONS = {"cpu": {"xla_cpu_use_fusion_emitters": False}}
 """XLA options of the render program, per backend. On the CPU, XLA's older elemental
-fusion emitters instead of its MLIR fusion emitters: the same image bit for bit, XLA's
+fusion emitters instead of its MLIR fusion emitters: the same image (within float32
+rounding; bit for bit in the benchmark's runs), XLA's
 compile CPU time 0.57x on milk_sphere, the same render time (docs/benchmarks.md "Compile time",
 `python benchmarks/compile_time.py`). A program that calls `render` inside its own
 `jax.jit` compiles with that jit's options: pass `compiler_options()` to it."""
