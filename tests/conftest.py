@@ -4,11 +4,11 @@ import os
 # the command line, run in-process by tests, must not turn this process over to the
 # user's persistent compilation cache (tests of the cache run subprocesses with their own)
 os.environ.setdefault("GLASSMILK_NO_CACHE", "1")
-# every program of the test process compiled as the renderer compiles its own on the CPU
-# (render._integrator.COMPILER_OPTIONS; also the ones inside jax.grad and fit's jits, which
-# take an outer jit's options): the same images, less compile time
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+# Nested programs (jax.grad, jvp, fit's and the tests' own jits) compile with XLA's
+# defaults, as they do for a user: render._integrator.COMPILER_OPTIONS apply to the
+# render's top-level jit only. (Set for every program through XLA_FLAGS, the elemental
+# emitters' float64 transcendental functions are noisy at the 1e-9 level that a float64
+# central difference resolves: test_gradients.py's ior 2.4 check failed by 1.6e-9.)
 
 import jax
 import jax.random as jr

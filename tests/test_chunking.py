@@ -77,8 +77,8 @@ def test_auto_bounds_the_ray_queries_of_a_chunk(name, backend):
     budget = AUTO_CHUNK_QUERIES.get(backend, AUTO_CHUNK_QUERIES_OTHER)
     assert c == AUTO_CHUNK_MIN or c * q <= budget
     assert c == AUTO_CHUNK_MAX or 2 * c * q > budget  # the largest such power of two
-    if scene.structure.has("translucent"):
-        assert c <= (16 if backend == "cpu" else 8192)
+    if scene.structure.has("translucent") and backend == "cpu":  # measured on the CPU only
+        assert c <= 16
     # the integrator's count agrees with the benchmark helper's (per camera sample)
     assert ray_queries_per_ray(scene) == _bench.ray_queries_per_sample(scene)
 

@@ -357,6 +357,7 @@ def test_dipole_and_glass_scenes_compile_none_of_the_walk(monkeypatch):
 
     monkeypatch.setattr(rw, "step", boom)
     monkeypatch.setattr(rw, "walk", boom)
+    monkeypatch.setattr(rw, "walk_batch", boom)
     glass = _scene({"type": "dielectric", "ior": 1.5}, SPHERE, spp=1, size=2)
     milk = _scene({"type": "translucent", "preset": "wholemilk"}, SPHERE, spp=1, size=2, sss_samples=1, light_samples=1)
     for s in (glass, milk):
