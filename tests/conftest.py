@@ -6,9 +6,11 @@ import os
 os.environ.setdefault("GLASSMILK_NO_CACHE", "1")
 # Nested programs (jax.grad, jvp, fit's and the tests' own jits) compile with XLA's
 # defaults, as they do for a user: render._integrator.COMPILER_OPTIONS apply to the
-# render's top-level jit only. (Set for every program through XLA_FLAGS, the elemental
-# emitters' float64 transcendental functions are noisy at the 1e-9 level that a float64
-# central difference resolves: test_gradients.py's ior 2.4 check failed by 1.6e-9.)
+# render's top-level jit only. (Set for every program through XLA_FLAGS, the default run
+# took 15.3 min, against 21.1 without, in two clean-clone runs; but float64 results move
+# by about an ulp, which a float64 central difference at step 3.6e-8 turns into ~6e-9:
+# test_gradients.py's ior 2.4 check, whose bound of 7e-9 leaves no room for the
+# difference's own rounding, failed by 1.6e-9.)
 
 import jax
 import jax.random as jr
