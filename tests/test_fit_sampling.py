@@ -221,23 +221,7 @@ def test_bad_flags_exit_2_with_one_line(extra, needle, tmp_path, capsys):
     assert needle in err and len(err.strip().splitlines()) == 1, err
 
 
-class _Stop(ValueError):
-    pass
-
-
-@pytest.fixture
-def captured(monkeypatch, tmp_path):
-    from render._image_io import write_image
-
-    write_image(str(tmp_path / "t.exr"), np.full((192, 192, 3), 0.3, np.float32))
-    seen = {}
-
-    def fake(scene, targets, materials, **kw):
-        seen.update(kw, scene=scene)
-        raise _Stop("stopped before fitting")
-
-    monkeypatch.setattr(fit, "fit_materials", fake)
-    return seen
+from test_fit_cli_flags import _Stop, captured  # noqa: E402,F401  (the fixture that stops `glassmilk fit` at fit.fit_materials)
 
 
 @pytest.mark.parametrize("extra, mode", [
