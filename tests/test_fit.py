@@ -206,7 +206,7 @@ def test_recovers_marble_from_every_coefficient_off_by_2x():
 # sentence ("The relative RMSE left is X (Y at the measured values") are this code's own
 # output: a REGRESSION GUARD (the configuration is deterministic), printed in the README
 # and docs/fitting.md. The independent checks are the qualitative claims (far less
-# absorption, 17-49% less scattering) and that the fit does not leave more error than the
+# absorption, 15-46% less scattering) and that the fit does not leave more error than the
 # measured coefficients do.
 
 
@@ -242,7 +242,7 @@ def test_mitsuba_fit_table_reads():
 def test_fit_to_the_mitsuba_volumetric_reference():
     """How the dipole's bias looks to the inverse problem: fitting the dipole to the
     volumetric reference moves sigma_a far below the measured value (its standard errors
-    are a large part of it: barely determined) and sigma_s' down by 17-49%, and leaves a
+    are a large part of it: barely determined) and sigma_s' down by 15-46%, and leaves a
     relative RMSE of 0.149 (0.152 at the measured coefficients; both include our own
     noise at this setting). Regression guard: the README's printed ratios and standard
     errors to their printed digit + 0.005 (the configuration is deterministic; the rest
