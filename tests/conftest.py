@@ -4,13 +4,14 @@ import os
 # the command line, run in-process by tests, must not turn this process over to the
 # user's persistent compilation cache (tests of the cache run subprocesses with their own)
 os.environ.setdefault("GLASSMILK_NO_CACHE", "1")
-# Nested programs (jax.grad, jvp, fit's and the tests' own jits) compile with XLA's
-# defaults, as they do for a user: render._integrator.COMPILER_OPTIONS apply to the
-# render's top-level jit only. (Set for every program through XLA_FLAGS, the default run
-# took 15.3 min, against 21.1 without, in two clean-clone runs; but float64 results move
-# by about an ulp, which a float64 central difference at step 3.6e-8 turns into ~6e-9:
-# test_gradients.py's ior 2.4 check, whose bound of 7e-9 leaves no room for the
-# difference's own rounding, failed by 1.6e-9.)
+# Every program of the test processes, the ones nested in jax.grad / jvp and the tests' own
+# jits included, compiles with the options the render's top-level jit uses on the CPU
+# (render._integrator.COMPILER_OPTIONS: XLA's elemental fusion emitters). The default run
+# took 15.3 min with them against 21.1 without, in two clean-clone runs. Float64 values
+# move by about an ulp with them; the float64 finite-difference checks bound their own
+# rounding (test_gradients.py, ROUNDING_ULPS).
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
 
 import jax
 import jax.random as jr
@@ -94,6 +95,12 @@ SLOW_BY_BUDGET = {
     "tests/test_fit_photo.py::test_garbage_under_the_mask_changes_nothing_and_without_it_does",
     "tests/test_render_aov.py::test_components_add_up_to_the_image[glass_sphere-tree]",
     "tests/test_path_random_walk.py::test_bench_counts_walk_iterations[whitted]",
+    "tests/test_gradients.py::test_milk_gradients_with_frozen_sampling_match_same_key_differences[optically_thin]",
+    "tests/test_gradients.py::test_frozen_sampling_at_the_current_values_changes_nothing",
+    "tests/test_fit_sampling.py::test_a_spent_budget_stops_the_fit_and_says_so",
+    "tests/test_distributed.py::test_two_processes_render_glass_bit_for_bit",
+    "tests/test_cli.py::test_render_and_bench_default_to_every_core",
+    "tests/test_cli_home.py::test_compilation_cache_cold_then_warm",
 }
 
 

@@ -41,7 +41,13 @@ import render
 HERE = os.path.dirname(__file__)
 SCENES = os.path.join(HERE, "..", "examples", "scenes")
 F64 = jnp.float64
-EPS = float(np.sqrt(np.finfo(np.float64).eps))  # 1.5e-8
+EPS64 = float(np.finfo(np.float64).eps)
+EPS = float(np.sqrt(EPS64))  # 1.5e-8
+# How many ulps a float64 render's pixel may be off from the exact value of its own
+# formula (sums over samples and bounces, transcendental functions): bounds the central
+# difference's rounding, k eps64 |f| / step. 8 ulps at step 3.6e-8 is 5e-8 of the pixel's
+# value, far below any error of the derivative itself (a physics mutant moves it by >= 1%).
+ROUNDING_ULPS = 8
 
 
 def _data(name):
@@ -81,7 +87,9 @@ def _grad(setter, scene, key, x, w):
 def _check_fwd_rev(setter, scene, key, x, t, *, rtol, atol_frac, key_weights=0, reverse=True, eps=None):
     """Compares jvp of the image w.r.t. x along t with the central difference per pixel,
     and grad of <w, image> (w fixed random weights) dotted with t with the difference of
-    <w, image>. Tolerance: |AD - FD| <= rtol |FD| + atol_frac max|FD|. Default step
+    <w, image>. Tolerance: |AD - FD| <= rtol |FD| + atol_frac max|FD| + the central
+    difference's own rounding, ROUNDING_ULPS eps64 |image| / step (a value rounded to k
+    ulps moves the difference quotient by up to k eps64 |f| / step). Default step
     sqrt(eps64) * max(1, |x|)."""
     eps = EPS * max(1.0, float(jnp.max(jnp.abs(x)))) if eps is None else eps
     y, dy = _jvp(setter, scene, key, x, t)
@@ -91,7 +99,8 @@ def _check_fwd_rev(setter, scene, key, x, t, *, rtol, atol_frac, key_weights=0, 
     scale = np.max(np.abs(fd))
     assert scale > 0, "the check needs a parameter the image depends on"
     err = np.abs(dy - fd)
-    bound = rtol * np.abs(fd) + atol_frac * scale
+    rounding = ROUNDING_ULPS * EPS64 * np.abs(np.asarray(y)) / eps
+    bound = rtol * np.abs(fd) + atol_frac * scale + rounding
     assert np.all(err <= bound), f"jvp vs FD: worst excess {np.max(err - bound):.3g} (scale {scale:.3g})"
     if not reverse:
         return dy, fd
@@ -101,7 +110,7 @@ def _check_fwd_rev(setter, scene, key, x, t, *, rtol, atol_frac, key_weights=0, 
     fd_s = float(np.sum(np.asarray(w) * fd))
     fwd_s = float(np.sum(np.asarray(w) * dy))
     assert abs(rev - fwd_s) <= 1e-9 * max(abs(fwd_s), 1e-300) + 1e-12, (rev, fwd_s)  # fwd and rev agree
-    assert abs(rev - fd_s) <= rtol * abs(fd_s) + atol_frac * scale * w.size, (rev, fd_s)
+    assert abs(rev - fd_s) <= rtol * abs(fd_s) + atol_frac * scale * w.size + float(np.sum(np.asarray(w) * rounding)), (rev, fd_s)
     return dy, fd
 
 

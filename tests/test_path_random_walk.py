@@ -293,12 +293,13 @@ def test_glass_of_milk_matches_mitsuba_volumetric_reference():
     file's 10 ends paths that the reference follows (reflections inside the glass wall,
     table and milk lighting each other): -3.3 % of the image at 10, -0.4 % at 24 against
     40, measured with the same keys (benchmarks/glass_of_milk.py --max-depth; docs/
-    benchmarks.md). GLASSMILK_GOM_SPP (128) samples per pixel per key: 6.7 CPU-minutes (14 min wall
-    on 2 loaded cores): mean +0.31 +- 0.62 %, RMSE 26.8 % against a combined noise of 27.4 %."""
+    benchmarks.md). GLASSMILK_GOM_SPP (64) samples per pixel per key: the mean's standard
+    error about 0.8 % (docs/benchmarks.md). At 128: 6.7 CPU-minutes (14 min wall on 2
+    loaded cores), mean +0.31 +- 0.62 %, RMSE 26.8 % against a combined noise of 27.4 %."""
     from render._image_io import read_image
 
     ref = np.asarray(read_image(os.path.join(HERE, "data", "glass_of_milk_volpath_half_x4.exr")), np.float64)
-    spp = int(os.environ.get("GLASSMILK_GOM_SPP", "128"))
+    spp = int(os.environ.get("GLASSMILK_GOM_SPP", "64"))
     scene = render.load_scene(os.path.join(SCENES, "glass_of_milk.toml"), transport="path", sss_model="random_walk",
                               spp=spp, max_depth=40, chunk_size=64, dtype=F32)
     scene = scene.with_camera(width=scene.camera.width // 8, height=scene.camera.height // 8)

@@ -108,7 +108,10 @@ def _small(path, **over):
 
 @pytest.mark.parametrize("path", sorted(glob.glob(os.path.join(SCENES, "*.toml"))), ids=os.path.basename)
 def test_every_scene_renders_finite(path):
-    scene = _small(path, spp=2, sss_samples=2, light_samples=1)
+    # the examples' --quick setting (examples/_example_common.py QUICK, 1/8 resolution):
+    # tests/test_examples.py's renders of the same scenes are the same programs, compiled
+    # once through the tests' compilation cache
+    scene = _small(path, spp=1, sss_samples=2, light_samples=1)
     img = np.asarray(render.render(scene))
     assert img.shape == (scene.camera.height, scene.camera.width, 3)
     assert np.all(np.isfinite(img)) and np.all(img >= 0)
