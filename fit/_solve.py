@@ -42,6 +42,7 @@ from ._coverage import object_coverage
 from ._nuisance import make_nuisances
 from ._residuals import LOSSES, FitArgs, model_images, scalar_loss
 from ._uncertainty import estimate as estimate_uncertainty
+from ._uncertainty import reserved_evaluations
 from ._determination import UNDETERMINED
 from ._ladder import check_solver, parse_models, scene_models, with_model
 from ._result import FitResult, MaterialFit, StageInfo
@@ -278,7 +279,7 @@ def _choose_sampling(stages, chosen_stage, report, y, args, res, jac, used_s, s_
         last = i == len(stages) - 1
         k = stages[i].downsample
         goal = render_noise if last else 2 * render_noise
-        n = n_solve * (1 + resample) + jacobian_keys + 1 if last else n_solve
+        n = n_solve * (1 + resample) + 1 + reserved_evaluations(jacobian_keys) if last else n_solve
         share = None
         if left is not None:
             share = left - compile_s if last else (left - compile_s) / (len(stages) - i)
@@ -543,7 +544,7 @@ def fit_materials(
             spp_s = stage.spp or scenes[0].settings.spp
             per_eval = unit_cost * spp_s / stage.downsample ** 2
             new_setting = rnd == 0  # a new stage compiles its setting
-            left = budget - (time.perf_counter() - t_start) - (jacobian_keys + 1) * per_eval \
+            left = budget - (time.perf_counter() - t_start) - (1 + reserved_evaluations(jacobian_keys)) * per_eval \
                 - (compile_s if new_setting else 0.0)
             fit_steps = int(left // per_eval) - 1  # the start's evaluation, then one per step
             what = f"stage {si}" + (f" round {rnd}" if rnd else "")

@@ -245,6 +245,14 @@ ROUNDS = 4
 """Evaluations at the K + 1 keys spent on the decorrelated steps, at most (the first is
 the one at the fixed-key solution that the standard errors need anyway)."""
 
+def reserved_evaluations(keys: int) -> int:
+    """Residual-and-Jacobian evaluations the time budget keeps for `estimate` with `keys`
+    other keys: `keys` at the fixed-key solution, then one decorrelated round at all
+    `keys` + 1 (the measured 32x32 case of docs/fitting.md took one round; a second and
+    third, when the first step is large, are not reserved)."""
+    return keys + (keys + 1 if keys > 0 and ROUNDS > 1 else 0)
+
+
 SHARED_KEY_RATIO = 0.1
 """The target is taken to share the noise of the fit's key when the median squared
 residual at that key is below this fraction of the other keys' (for an independent

@@ -60,3 +60,43 @@ def test_the_decorrelated_root_is_unbiased_where_the_fixed_key_minimum_is_not():
     sem_f, sem_r = fixed.std(ddof=1) / np.sqrt(fixed.size), root.std(ddof=1) / np.sqrt(root.size)
     assert TRUE - fixed.mean() > 10 * sem_f, (fixed.mean(), sem_f)
     assert abs(root.mean() - TRUE) < 4 * sem_r, (root.mean(), sem_r)
+
+
+def test_the_budget_reserves_the_evaluations_of_one_decorrelated_round(monkeypatch):
+    """`fit._uncertainty.estimate` on the toy (its residuals in place of renders): from the
+    fixed-key minimum the first decorrelated step is large (the fixed-key bias, about 0.14
+    of theta), so it evaluates the other keys at the solution and all keys once more
+    before the next step falls below the stopping size; that count is what the fitter's
+    time budget keeps back for the standard errors (`reserved_evaluations`). An
+    evaluation is one render's residuals and Jacobian at one key."""
+    import types
+
+    import jax.numpy as jnp
+
+    from fit import _uncertainty as U
+
+    rng = np.random.default_rng(3)
+    h, w = 4, N // 12  # N residuals as an h x w RGB image
+    t = TRUE + ETA * rng.normal(size=N)
+    eps = rng.normal(size=(K1, N))
+    evaluations = []
+
+    def fake_evaluate(value, args, keys, r0=None, J0=None):
+        R, J = _residuals(float(np.asarray(value)[0]), eps[:keys + 1], t)
+        evaluations.append(keys + (r0 is None))
+        if r0 is not None:
+            R, J = R.copy(), J.copy()
+            R[0], J[0] = r0, J0
+        return R, J
+
+    monkeypatch.setattr(U, "_evaluate", fake_evaluate)
+    grid = np.linspace(0.5, 1.5, 2001)
+    theta0 = float(grid[np.argmin(np.sum((grid[:, None] + S * grid[:, None] ** 2 * eps[0] - t) ** 2, axis=1))])
+    R0, J0 = _residuals(theta0, eps[:1], t)
+    args = types.SimpleNamespace(targets=[np.zeros((h, w, 3))])
+    used = np.ones(N, bool)
+    value, cov, budget = U.estimate(jnp.asarray([theta0]), args, R0[0], J0[0], used, [np.ones((h, w), bool)],
+                                    keys=K1 - 1, target_noise=None)
+    assert float(np.asarray(value)[0]) > theta0 + 0.05  # the step was taken (the fixed-key bias removed)
+    assert len(evaluations) == 2  # at the solution, then one round
+    assert sum(evaluations) == U.reserved_evaluations(K1 - 1) == 2 * (K1 - 1) + 1
