@@ -87,7 +87,8 @@ class FitResult:
     - `rel_rmse`: relative RMSE of the fit per target over its mask,
       sqrt(mean((fit - target)^2)) / mean(target).
     - `time_s`: wall time of the whole fit (compilation included); `step_time_s`: the
-      median time of one solver step of the last stage.
+      median time of one solver step of the last stage, over its re-freezing rounds (nan
+      when it took one step).
     - `scene`: the (first) scene with the fitted coefficients in it.
     """
 
@@ -176,7 +177,9 @@ class FitResult:
                      f"relative RMSE {', '.join(f'{r:.4f}' for r in self.rel_rmse)}")
         if self.stages and self.stages[-1].stop:
             lines.append(f"stopped: {self.stages[-1].stop}")
-        lines.append(f"time {self.time_s:.1f} s (compilation included), {self.step_time_s:.3f} s per step")
+        per_step = (f"{self.step_time_s:.3f} s per step" if np.isfinite(self.step_time_s)
+                    else "no step-to-step time (one step in the last stage)")
+        lines.append(f"time {self.time_s:.1f} s (compilation included), {per_step}")
         if len(self.stages) > 1 or self.ladder:
             lines += self.stage_lines()
         if len(self.ladder) > 1:

@@ -531,6 +531,7 @@ def fit_materials(
         y = {**y, **nz.initial(jnp.result_type(float))}
     sol_obj = make_solver(solver, rtol, atol)
     losses, stage_of, trials, infos = [], [], [], []
+    step_times: dict = {}  # stage -> the times of its solver steps, over its re-freezing rounds
     all_steps: list[StepInfo] = []
     last = None
     runs = [(si, 0) for si in range(len(stages))]
@@ -617,8 +618,10 @@ def fit_materials(
         losses += hist
         stage_of += [stage_index] * len(hist)
         trials += stage_trials
-        times = np.diff(stamps)
-        step_time = float(np.median(times)) if len(times) else float("nan")
+        times = step_times.setdefault(si, [])
+        times.extend(np.diff(stamps).tolist())
+        # a round of one step has no step-to-step time of its own: its stage's other rounds'
+        step_time = float(np.median(times)) if times else float("nan")
         sc0 = s_scenes[0]
         infos.append(StageInfo(stage.downsample, sc0.camera.width, sc0.camera.height, sc0.settings.spp,
                                sc0.settings.sss_samples, int(nsteps), msg, ok, final_loss, elapsed, rnd, stop,

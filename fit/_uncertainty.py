@@ -344,8 +344,11 @@ def estimate(value, args: FitArgs, r0: np.ndarray, J0: np.ndarray, used: np.ndar
 
     warnings = []
     if render_var >= RENDER_NOISE_WARN * target_var:
+        theirs = (f"comparable to the target's ({100 * np.sqrt(target_var):.2g}%)" if target_var > 0 else
+                  "above the target's, which is not resolved next to it (estimated 0; the residual left is "
+                  "counted as model error)")
         warnings.append(f"the fit's own render noise ({100 * np.sqrt(render_var):.2g}% of the mean per residual) is "
-                        f"comparable to the target's ({100 * np.sqrt(target_var):.2g}%): the fit chases its own noise; "
+                        f"{theirs}: the fit chases its own noise; "
                         f"raise spp / sss_samples (the standard errors include it)")
     budget = ErrorBudget(keys, render_var, target_var, model_var, source, spread, fixed, tuple(warnings),
                          fixed_key_value=flat0, fixed_key_sandwich_cov=cov0, decorrelated=tuple(trail),
