@@ -57,12 +57,20 @@ def _env(buffered: bool = False) -> dict:
     return env
 
 
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt_when(out, needle: str, timeout: float = 120.0):
     """Start `glassmilk render GLASS -o out` (64 spp in chunks of 16384 rays, rendered in
     32 blocks: seconds of rendering after the first), wait for a stderr line containing `needle`,
     send SIGINT, and return (status, stdout, stderr)."""
     cmd = _cli("render", GLASS, "-o", str(out), "--spp", "64", "--chunk-size", "16384")
-    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()) as proc:
+    # as a command typed at a shell: SIGINT at its default (a test run started in the
+    # background by a shell without job control inherits SIGINT ignored, and so would the
+    # child, which then renders on)
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
+                          preexec_fn=_default_sigint) as proc:
         lines: list[str] = []
         found: list[str] = []
         seen = threading.Event()
