@@ -12,6 +12,7 @@ the write itself is covered in-process below (the temp file is removed, the targ
 untouched).
 """
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -57,8 +58,21 @@ def _env(buffered: bool = False) -> dict:
     return env
 
 
-def _default_sigint():
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+@contextlib.contextmanager
+def _sigint_not_ignored():
+    """The child starts as a command typed at a shell, with SIGINT at its default. A test
+    run started in the background by a shell without job control has SIGINT ignored,
+    which a child inherits (it would render on). A handled signal is reset to its default
+    in the child by exec, so while the child starts this process handles SIGINT. (Not a
+    `preexec_fn`: forking a process that runs JAX warns, and warnings are errors here.)"""
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        yield
+        return
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _interrupt_when(out, needle: str, timeout: float = 120.0):
@@ -66,11 +80,9 @@ def _interrupt_when(out, needle: str, timeout: float = 120.0):
     32 blocks: seconds of rendering after the first), wait for a stderr line containing `needle`,
     send SIGINT, and return (status, stdout, stderr)."""
     cmd = _cli("render", GLASS, "-o", str(out), "--spp", "64", "--chunk-size", "16384")
-    # as a command typed at a shell: SIGINT at its default (a test run started in the
-    # background by a shell without job control inherits SIGINT ignored, and so would the
-    # child, which then renders on)
-    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
-                          preexec_fn=_default_sigint) as proc:
+    with _sigint_not_ignored():
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    with proc:
         lines: list[str] = []
         found: list[str] = []
         seen = threading.Event()
