@@ -279,6 +279,7 @@ def _choose_sampling(stages, chosen_stage, report, y, args, res, jac, used_s, s_
         last = i == len(stages) - 1
         k = stages[i].downsample
         goal = render_noise if last else 2 * render_noise
+        # the solves, the fitted images' render (1) and the standard errors' evaluations
         n = n_solve * (1 + resample) + 1 + reserved_evaluations(jacobian_keys) if last else n_solve
         share = None
         if left is not None:
@@ -545,6 +546,7 @@ def fit_materials(
             spp_s = stage.spp or scenes[0].settings.spp
             per_eval = unit_cost * spp_s / stage.downsample ** 2
             new_setting = rnd == 0  # a new stage compiles its setting
+            # kept back: the fitted images' render (1) and the standard errors' evaluations
             left = budget - (time.perf_counter() - t_start) - (1 + reserved_evaluations(jacobian_keys)) * per_eval \
                 - (compile_s if new_setting else 0.0)
             fit_steps = int(left // per_eval) - 1  # the start's evaluation, then one per step

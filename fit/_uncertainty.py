@@ -245,6 +245,7 @@ ROUNDS = 4
 """Evaluations at the K + 1 keys spent on the decorrelated steps, at most (the first is
 the one at the fixed-key solution that the standard errors need anyway)."""
 
+
 def reserved_evaluations(keys: int) -> int:
     """Residual-and-Jacobian evaluations the time budget keeps for `estimate` with `keys`
     other keys: `keys` at the fixed-key solution, then one decorrelated round at all
