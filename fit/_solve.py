@@ -235,6 +235,12 @@ def _make_args(scenes, keys, targets, masks, materials, fit_exposure, nuisances=
 # --- the sampling the fitter chooses (fit._sampling) ----------------------------------------
 
 
+def _kept_back(jacobian_keys: int) -> int:
+    """Evaluations the time budget keeps back after the last solve: the fitted images'
+    render and the standard errors' (`fit._uncertainty.reserved_evaluations`)."""
+    return 1 + reserved_evaluations(jacobian_keys)
+
+
 def _choose_sampling(stages, chosen_stage, report, y, args, res, jac, used_s, s_masks, stage0, spp0, evals0,
                      target_noise, render_noise, budget, elapsed, compile_s, resample, jacobian_keys) -> float | None:
     """After the first solve: measure the render's and the target's noise at its solution
@@ -279,8 +285,7 @@ def _choose_sampling(stages, chosen_stage, report, y, args, res, jac, used_s, s_
         last = i == len(stages) - 1
         k = stages[i].downsample
         goal = render_noise if last else 2 * render_noise
-        # the solves, the fitted images' render (1) and the standard errors' evaluations
-        n = n_solve * (1 + resample) + 1 + reserved_evaluations(jacobian_keys) if last else n_solve
+        n = n_solve * (1 + resample) + _kept_back(jacobian_keys) if last else n_solve
         share = None
         if left is not None:
             share = left - compile_s if last else (left - compile_s) / (len(stages) - i)
@@ -546,8 +551,7 @@ def fit_materials(
             spp_s = stage.spp or scenes[0].settings.spp
             per_eval = unit_cost * spp_s / stage.downsample ** 2
             new_setting = rnd == 0  # a new stage compiles its setting
-            # kept back: the fitted images' render (1) and the standard errors' evaluations
-            left = budget - (time.perf_counter() - t_start) - (1 + reserved_evaluations(jacobian_keys)) * per_eval \
+            left = budget - (time.perf_counter() - t_start) - _kept_back(jacobian_keys) * per_eval \
                 - (compile_s if new_setting else 0.0)
             fit_steps = int(left // per_eval) - 1  # the start's evaluation, then one per step
             what = f"stage {si}" + (f" round {rnd}" if rnd else "")

@@ -110,7 +110,8 @@ def _check_fwd_rev(setter, scene, key, x, t, *, rtol, atol_frac, key_weights=0, 
     fd_s = float(np.sum(np.asarray(w) * fd))
     fwd_s = float(np.sum(np.asarray(w) * dy))
     assert abs(rev - fwd_s) <= 1e-9 * max(abs(fwd_s), 1e-300) + 1e-12, (rev, fwd_s)  # fwd and rev agree
-    assert abs(rev - fd_s) <= rtol * abs(fd_s) + atol_frac * scale * w.size + float(np.sum(np.asarray(w) * rounding)), (rev, fd_s)
+    rounding_s = float(np.sum(np.asarray(w) * rounding))
+    assert abs(rev - fd_s) <= rtol * abs(fd_s) + atol_frac * scale * w.size + rounding_s, (rev, fd_s)
     return dy, fd
 
 

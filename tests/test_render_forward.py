@@ -97,6 +97,19 @@ def test_glass_sphere_matches_mitsuba_reference():
     assert abs(relative_mean_error(b, ref)) < 0.002
 
 
+def _example_quick_setting() -> dict:
+    """examples/_example_common.py's QUICK (spp, light_samples, sss_samples), the one
+    place it is set."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "_example_common", os.path.join(HERE, "..", "examples", "_example_common.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.QUICK_SCALE == 8  # _small's 1/8
+    return dict(module.QUICK)
+
+
 def _small(path, **over):
     with open(path, "rb") as f:
         data = tomllib.load(f)
@@ -108,10 +121,9 @@ def _small(path, **over):
 
 @pytest.mark.parametrize("path", sorted(glob.glob(os.path.join(SCENES, "*.toml"))), ids=os.path.basename)
 def test_every_scene_renders_finite(path):
-    # the examples' --quick setting (examples/_example_common.py QUICK, 1/8 resolution):
-    # tests/test_examples.py's renders of the same scenes are the same programs, compiled
-    # once through the tests' compilation cache
-    scene = _small(path, spp=1, sss_samples=2, light_samples=1)
+    # the examples' --quick setting (1/8 resolution): tests/test_examples.py's renders of
+    # the same scenes are the same programs, compiled once through the tests' cache
+    scene = _small(path, **_example_quick_setting())
     img = np.asarray(render.render(scene))
     assert img.shape == (scene.camera.height, scene.camera.width, 3)
     assert np.all(np.isfinite(img)) and np.all(img >= 0)
