@@ -101,6 +101,11 @@ SLOW_BY_BUDGET = {
     "tests/test_distributed.py::test_two_processes_render_glass_bit_for_bit",
     "tests/test_cli.py::test_render_and_bench_default_to_every_core",
     "tests/test_cli_home.py::test_compilation_cache_cold_then_warm",
+    "tests/test_gradients.py::test_milk_gradients_are_derivatives_of_the_expected_image[optically_thin]",
+    "tests/test_fit_examples.py::test_fit_milk_quick",
+    "tests/test_gradients.py::test_glass_ior_gradients_match_finite_differences[1.02]",
+    "tests/test_fit_photo.py::test_cli_fits_the_nuisances_of_a_photograph",
+    "tests/test_random_walk.py::test_frozen_sampling_gradients_match_same_key_differences",
 }
 
 
