@@ -8,6 +8,7 @@ Measures, each as a fresh process (median of --repeat runs, interleaved):
 * `glassmilk render glass_sphere -o out.png --spp 1`, first run on an empty compilation
   cache (cold) and the run after it (warm: the program comes from JAX's persistent
   cache);
+* the same warm run writing `out.exr` (no sRGB encoding: colour-science is not imported);
 * a bad scene file's one-line error (`fov = 400`; exit status 2);
 * `glassmilk --help`.
 
@@ -44,13 +45,16 @@ def _run(tree: str, args: list[str], env_extra: dict) -> tuple[float, int]:
     return time.perf_counter() - t0, p.returncode
 
 
+KEYS = ("cold", "warm", "warm_exr", "bad", "help")
+
+
 def measure(tree: str, repeat: int, work: str) -> dict[str, list[float]]:
     scene = os.path.join(tree, "examples", "scenes", "glass_sphere.toml")
     bad = os.path.join(work, "bad.toml")
     with open(scene) as f, open(bad, "w") as g:
         g.write(f.read().replace("fov = 40", "fov = 400"))
     out = os.path.join(work, "out.png")
-    res: dict[str, list[float]] = {k: [] for k in ("cold", "warm", "bad", "help")}
+    res: dict[str, list[float]] = {k: [] for k in KEYS}
     for i in range(repeat):
         cache = tempfile.mkdtemp(prefix="cache-", dir=work)  # empty: a cold start
         env = {"GLASSMILK_CACHE_DIR": cache}
@@ -59,6 +63,10 @@ def measure(tree: str, repeat: int, work: str) -> dict[str, list[float]]:
             if rc != 0:
                 raise SystemExit(f"{tree}: render exited {rc}")
             res[key].append(t)
+        t, rc = _run(tree, ["render", scene, "-o", os.path.join(work, "out.exr"), "--spp", "1", "-q"], env)
+        if rc != 0:
+            raise SystemExit(f"{tree}: render exited {rc}")
+        res["warm_exr"].append(t)
         t, rc = _run(tree, ["render", bad, "-o", out], env)
         if rc != 2:
             raise SystemExit(f"{tree}: the bad scene exited {rc}, expected 2")
@@ -75,7 +83,7 @@ def main() -> None:
     args = ap.parse_args()
     trees = [("this tree", C.ROOT)] + ([("before", os.path.abspath(args.before))] if args.before else [])
     with tempfile.TemporaryDirectory() as work:
-        results = {name: {k: [] for k in ("cold", "warm", "bad", "help")} for name, _ in trees}
+        results = {name: {k: [] for k in KEYS} for name, _ in trees}
         for _ in range(args.repeat):  # interleaved, so that the load of the machine hits both alike
             for name, tree in trees:
                 for k, v in measure(tree, 1, work).items():
@@ -88,6 +96,7 @@ def main() -> None:
     print("|---|" + "---|" * len(cols))
     rows = (("cold", "`render glass_sphere --spp 1`, first run (empty cache)"),
             ("warm", "`render glass_sphere --spp 1`, second run"),
+            ("warm_exr", "the same, writing an EXR"),
             ("bad", "bad scene file's error (exit 2)"),
             ("help", "`glassmilk --help`"))
     for key, label in rows:

@@ -23,7 +23,6 @@ import os
 import tempfile
 from collections.abc import Mapping
 
-import colour
 import numpy as np
 import OpenImageIO as oiio
 
@@ -47,6 +46,14 @@ class ImageError(ValueError):
     """An image could not be read or written; the message names the file."""
 
 
+def _colour():
+    """colour-science, imported on first use: importing it takes 1-3 s (it imports its
+    plotting module, and matplotlib with it), which an EXR's read or write never needs."""
+    import colour
+
+    return colour
+
+
 # --------------------------------------------------------------------------------------
 # sRGB transfer function
 # --------------------------------------------------------------------------------------
@@ -57,12 +64,14 @@ def srgb_encode(linear) -> np.ndarray:
 
     ``12.92 x`` for ``x <= 0.0031308``, ``1.055 x**(1/2.4) - 0.055`` above.  No clipping.
     """
+    colour = _colour()
     with colour.domain_range_scale("reference"):
         return np.asarray(colour.cctf_encoding(np.asarray(linear, dtype=np.float64), function="sRGB"))
 
 
 def srgb_decode(encoded) -> np.ndarray:
     """sRGB-encoded values -> linear values (IEC 61966-2-1 EOTF), via colour-science."""
+    colour = _colour()
     with colour.domain_range_scale("reference"):
         return np.asarray(colour.cctf_decoding(np.asarray(encoded, dtype=np.float64), function="sRGB"))
 

@@ -12,8 +12,9 @@ pixel and channel.  Computations are in float64.
 
 from __future__ import annotations
 
-import colour
 import numpy as np
+
+from ._image_io import _colour
 
 __all__ = ["block_average", "delta_e_2000", "linear_srgb_to_lab", "relative_mean_error", "relative_rmse"]
 
@@ -99,6 +100,7 @@ def linear_srgb_to_lab(rgb) -> np.ndarray:
     a = np.asarray(rgb, dtype=np.float64)
     if a.shape[-1:] != (3,):
         raise ValueError(f"expected RGB data with a last axis of size 3, got shape {a.shape}")
+    colour = _colour()
     with colour.domain_range_scale("reference"):
         cs = colour.RGB_COLOURSPACES["sRGB"]
         xyz = colour.RGB_to_XYZ(a, cs, apply_cctf_decoding=False)
@@ -117,6 +119,7 @@ def delta_e_2000(img, ref) -> float:
     a, b = _pair(img, ref, 1)
     if a.ndim != 3 or a.shape[2] != 3:
         raise ValueError(f"delta_e_2000 needs (H, W, 3) RGB images, got shape {a.shape}")
+    colour = _colour()
     with colour.domain_range_scale("reference"):
         de = colour.delta_E(linear_srgb_to_lab(a), linear_srgb_to_lab(b), method="CIE 2000")
     return float(np.mean(de))

@@ -457,3 +457,26 @@ def test_read_exr_layers_rejects_unknown_grouping(tmp_path):
     _oiio_write(p, np.zeros((2, 2, 2), np.float32), names=["uv.U", "uv.V"])
     with pytest.raises(ImageError, match=r"uv\.exr.*'uv'"):
         read_exr_layers(p)
+
+
+def test_exr_files_do_not_import_colour_science(tmp_path):
+    """colour-science is imported where an sRGB transform is needed (a PNG's write), not
+    for an EXR's write and read: its import takes 1-3 s (it imports matplotlib), which a
+    command that writes an EXR would otherwise pay."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from render import read_image, write_image\n"
+        "img = np.full((2, 3, 3), 0.25, np.float32)\n"
+        "write_image(sys.argv[1], img)\n"
+        "assert np.array_equal(read_image(sys.argv[1]), img)\n"
+        "assert 'colour' not in sys.modules, 'an EXR write or read imported colour-science'\n"
+        "write_image(sys.argv[2], img)\n"
+        "assert 'colour' in sys.modules\n"
+    )
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "a.exr"), str(tmp_path / "a.png")],
+                       cwd=root, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
