@@ -9,9 +9,22 @@ os.environ.setdefault("GLASSMILK_NO_CACHE", "1")
 # (render._integrator.COMPILER_OPTIONS: XLA's elemental fusion emitters). The default run
 # took 15.3 min with them against 21.1 without, in two clean-clone runs. Float64 values
 # move by about an ulp with them; the float64 finite-difference checks bound their own
-# rounding (test_gradients.py, ROUNDING_ULPS).
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+# rounding (test_gradients.py, ROUNDING_ULPS). XLA reads XLA_FLAGS when its CPU backend
+# starts (the first computation), which importing the render does not do.
+
+
+def _render_options_for_every_program():
+    from render._integrator import COMPILER_OPTIONS
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    for name, value in COMPILER_OPTIONS.get("cpu", {}).items():
+        if name not in flags:
+            text = str(value).lower() if isinstance(value, bool) else str(value)
+            flags = f"{flags} --{name}={text}".strip()
+    os.environ["XLA_FLAGS"] = flags
+
+
+_render_options_for_every_program()
 
 import jax
 import jax.random as jr

@@ -97,25 +97,24 @@ def test_glass_sphere_matches_mitsuba_reference():
     assert abs(relative_mean_error(b, ref)) < 0.002
 
 
-def _example_quick_setting() -> dict:
-    """examples/_example_common.py's QUICK (spp, light_samples, sss_samples), the one
-    place it is set."""
+def _example_quick_setting() -> tuple[int, dict]:
+    """examples/_example_common.py's QUICK_SCALE and QUICK (spp, light_samples,
+    sss_samples), the one place they are set."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location(
         "_example_common", os.path.join(HERE, "..", "examples", "_example_common.py"))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    assert module.QUICK_SCALE == 8  # _small's 1/8
-    return dict(module.QUICK)
+    return module.QUICK_SCALE, dict(module.QUICK)
 
 
-def _small(path, **over):
+def _small(path, scale=8, **over):
     with open(path, "rb") as f:
         data = tomllib.load(f)
     cam = data["camera"]
-    cam["width"] = max(8, cam.get("width", 256) // 8)
-    cam["height"] = max(8, cam.get("height", 256) // 8)
+    cam["width"] = max(8, cam.get("width", 256) // scale)
+    cam["height"] = max(8, cam.get("height", 256) // scale)
     return render.scene_from_dict(data, source=path, dtype=F32, **over)
 
 
@@ -123,7 +122,8 @@ def _small(path, **over):
 def test_every_scene_renders_finite(path):
     # the examples' --quick setting (1/8 resolution): tests/test_examples.py's renders of
     # the same scenes are the same programs, compiled once through the tests' cache
-    scene = _small(path, **_example_quick_setting())
+    scale, quick = _example_quick_setting()
+    scene = _small(path, scale=scale, **quick)
     img = np.asarray(render.render(scene))
     assert img.shape == (scene.camera.height, scene.camera.width, 3)
     assert np.all(np.isfinite(img)) and np.all(img >= 0)
