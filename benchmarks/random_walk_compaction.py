@@ -1,13 +1,15 @@
 """Compaction of finished walks (render/_random_walk.py `walk_batch`): the same random-walk
-render of milk_sphere with and without it, for a few chunk sizes.
+render of milk_sphere with each method ("off", "narrow", "pool"), for a few chunk sizes.
 
     python benchmarks/random_walk_compaction.py [SPP] [--chunks 64,256,1024] [--repeats 3]
+        [--methods off,narrow,pool] [--nee]
 
 milk_sphere with --sss-model random_walk at 24x24 (1/8 resolution), SPP camera samples per
-pixel (default 16), float32, one key. Per chunk size and setting: compile time, the
-median of `--repeats` renders (compaction off and on interleaved, so that the machine's
-load hits both alike), scattering events per second, and the largest difference between
-the two images (compaction changes no path's numbers: 0 expected).
+pixel (default 16), float32, one key; `--nee` turns on next-event estimation in the walk
+(`walk_nee`, the scene's sphere light). Per chunk size and method: compile time, the
+median of `--repeats` renders (the methods interleaved, so that the machine's load hits
+them alike), scattering events per second, and the largest difference from the first
+method's image (compaction changes no path's numbers: rounding expected).
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ def main():
     p.add_argument("spp", nargs="?", type=int, default=16)
     p.add_argument("--chunks", default="64,256,1024")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--methods", default="off,narrow,pool")
+    p.add_argument("--nee", action="store_true")
     args = p.parse_args()
     if args.quick:
         args.chunks, args.repeats = "64", 1
@@ -36,37 +40,43 @@ def main():
     import render
     import render._random_walk as rw
 
+    methods = args.methods.split(",")
     print(machine_line())
-    print(f"milk_sphere, random walk, 24x24, {args.spp} spp; compaction widths: chunk, chunk / "
-          f"{rw.COMPACT_FACTOR}, ... (at least {rw.COMPACT_MIN})")
+    print(f"milk_sphere, random walk{' with NEE' if args.nee else ''}, 24x24, {args.spp} spp; widths: "
+          f"narrow: chunk then chunk / {rw.COMPACT_FACTOR} (at least {rw.COMPACT_MIN} lanes); pool: "
+          f"{rw.POOL_LANES} lanes, {rw.POOL_LANES_NEE} where the walk does next-event estimation")
     print("| chunk | compaction | widths | compile (s) | render (s) | events/path | events/s | max abs diff |")
     print("|---|---|---|---|---|---|---|---|")
+    extra = {"walk_nee": True} if args.nee else {}
     for chunk in [int(c) for c in args.chunks.split(",")]:
         scene = render.load_scene(os.path.join(ROOT, "examples", "scenes", "milk_sphere.toml"), dtype=jnp.float32,
-                                  sss_model="random_walk", spp=args.spp, chunk_size=chunk).with_camera(width=24, height=24)
+                                  sss_model="random_walk", spp=args.spp, chunk_size=chunk,
+                                  **extra).with_camera(width=24, height=24)
         fns, comp, imgs, ev = {}, {}, {}, {}
-        for on in (False, True):
-            rw.COMPACT = on  # read when the render is traced: compile each ahead of time, caches cleared
+        for m in methods:
+            rw.COMPACTION = m  # read when the render is traced: compile each ahead of time, caches cleared
             jax.clear_caches()
             t0 = time.perf_counter()
-            fns[on] = jax.jit(lambda s, k: render.render(s, k, aovs=True)).lower(scene, jax.random.key(0)).compile()
-            out = jax.block_until_ready(fns[on](scene, jax.random.key(0)))
-            comp[on] = time.perf_counter() - t0
-            ev[on] = float(np.mean(out["walk_events"]))
-        rw.COMPACT = True
-        times = {False: [], True: []}
+            fns[m] = jax.jit(lambda s, k: render.render(s, k, aovs=True)).lower(scene, jax.random.key(0)).compile()
+            out = jax.block_until_ready(fns[m](scene, jax.random.key(0)))
+            comp[m] = time.perf_counter() - t0
+            ev[m] = float(np.mean(out["walk_events"]))
+        rw.COMPACTION = "pool"
+        jax.clear_caches()
+        times = {m: [] for m in methods}
         for _ in range(args.repeats):
-            for on in (False, True):
+            for m in methods:
                 t0 = time.perf_counter()
-                out = jax.block_until_ready(fns[on](scene, jax.random.key(1)))
-                times[on].append(time.perf_counter() - t0)
-                imgs[on] = sum(np.asarray(out[c], np.float64) for c in ("specular", "diffuse", "diffusion", "single"))
-        diff = float(np.max(np.abs(imgs[True] - imgs[False])))
-        for on in (False, True):
-            t = float(np.median(times[on]))
-            widths = rw.compaction_widths(chunk) if on else (chunk,)
-            print(f"| {chunk} | {'on' if on else 'off'} | {', '.join(map(str, widths))} | {comp[on]:.0f} | {t:.2f} | "
-                  f"{ev[on]:.1f} | {ev[on] * 24 * 24 * args.spp / t:.3g} | {diff:.1e} |", flush=True)
+                out = jax.block_until_ready(fns[m](scene, jax.random.key(1)))
+                times[m].append(time.perf_counter() - t0)
+                imgs[m] = sum(np.asarray(out[c], np.float64) for c in ("specular", "diffuse", "diffusion", "single"))
+        for m in methods:
+            t = float(np.median(times[m]))
+            diff = float(np.max(np.abs(imgs[m] - imgs[methods[0]])))
+            widths = {"off": (chunk,), "narrow": rw.compaction_widths(chunk),
+                      "pool": (rw.pool_width(scene, chunk),)}[m]
+            print(f"| {chunk} | {m} | {', '.join(map(str, widths))} | {comp[m]:.0f} | {t:.2f} | "
+                  f"{ev[m]:.1f} | {ev[m] * 24 * 24 * args.spp / t:.3g} | {diff:.1e} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -301,7 +301,9 @@ def _sphere_solve(x, center, radius, eta, e1, y2, distant, branch=0):
         alpha = jnp.arccos(jax.lax.stop_gradient(ratio))
     alpha_s = jax.lax.stop_gradient(alpha)
     grid = alpha_s * jnp.linspace(-1.0, 1.0, N_GRID + 1, dtype=x.dtype)
-    sign = 1.0 if branch == 0 else -1.0  # the Newton iteration wants g increasing
+    # the Newton iteration wants g increasing; branch may be traced (`sphere_point_all`
+    # maps over both: one copy of the solve in the program)
+    sign = 1.0 - 2.0 * branch if isinstance(branch, int) else (1 - 2 * branch).astype(x.dtype)
 
     def path_and_slope(phi, prm, _f=path_and_slope):
         L, g = _f(phi, prm)
@@ -337,7 +339,7 @@ def sphere_point(x, y, center, radius, eta, branch: int = 0) -> Connection:
     stationary point is on the far side of the sphere seen from y. Total internal
     reflection never blocks a solution that exists: at a root with cos_out > 0 the
     tangential Snell condition gives sin(theta_out) = eta sin(theta_in) < 1.
-    `branch=1` (static) returns instead a local maximum of the optical path, the
+    `branch=1` (static, or a traced 0/1) returns instead a local maximum of the optical path, the
     second refracted ray where two reach x (`sphere_point_all` returns both).
     """
     v = y - center
@@ -378,13 +380,12 @@ def sphere_point_all(x, y, center, radius, eta) -> Connection:
     the path's minimum (index 0, the same as `sphere_point`) and a maximum (index 1,
     valid only near the caustic of grazing entry, where two rays from y reach x).
     The irradiance at x is the sum over the valid ones."""
-    return _stack([sphere_point(x, y, center, radius, eta, 0), sphere_point(x, y, center, radius, eta, 1)])
+    return jax.vmap(lambda b: sphere_point(x, y, center, radius, eta, b))(jnp.arange(2))
 
 
 def sphere_direction_all(x, light_direction, center, radius, eta) -> Connection:
     """Both connections of `sphere_direction` (see `sphere_point_all`)."""
-    return _stack([sphere_direction(x, light_direction, center, radius, eta, 0),
-                   sphere_direction(x, light_direction, center, radius, eta, 1)])
+    return jax.vmap(lambda b: sphere_direction(x, light_direction, center, radius, eta, b))(jnp.arange(2))
 
 
 # -- plane -----------------------------------------------------------------------------

@@ -49,9 +49,9 @@ current coefficients, so a fixed-key render is a smooth function of sigma_a, sig
 g (Russian roulette uses the frozen weights too). Derivatives: forward mode (`jax.jvp`,
 what the fitter uses). The walk is a `lax.while_loop`, which reverse mode (`jax.grad`)
 cannot differentiate; memory stays bounded by the chunk whatever the path lengths.
-Under Whitted transport a batch's walks are compacted (`walk_batch`): once few of them
-are still running, those few are iterated in a narrower batch, so that the finished
-ones stop costing iterations (the same numbers, path by path).
+Under Whitted transport a batch's walks are compacted (`walk_batch`): one loop iterates
+a narrower batch fed with the walks still running, so that the finished ones stop
+costing iterations (the same numbers, path by path).
 """
 
 from __future__ import annotations
@@ -534,39 +534,76 @@ def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, se
     return finish(jax.lax.while_loop(active, body, start(st, ev, ws, pid)))
 
 
-COMPACT = True
-"""Whether Whitted transport's walks are compacted (`walk_batch`; read when a render is
-traced: benchmarks/random_walk_compaction.py measures both)."""
+COMPACTION = "auto"
+"""How Whitted transport's batched walks skip the iterations of finished ones
+(`walk_batch`; read when a render is traced: benchmarks/random_walk_compaction.py
+measures them): "pool" (one loop at a narrow width, fed with the running walks),
+"narrow" (the full width while many run, then a batch `COMPACT_FACTOR` times narrower:
+two copies of the walk's body in the program), "off" (the plain batched while_loop), or
+"auto": "pool" where the walk's body does next-event estimation (`body_does_nee`), else
+"narrow" (the faster of the two for each body, measured)."""
+COMPACTIONS = ("auto", "pool", "narrow", "off")
+POOL_LANES = 64
+"""The lanes "pool" compaction iterates at ..."""
+POOL_LANES_NEE = 32
+"""... and where the walk's body does next-event estimation (each lane's iteration is
+then dearer, and the lanes idle in the last iterations cost more than the loop's own
+overhead per iteration: docs/benchmarks.md, "Compaction of finished walks")."""
 COMPACT_FACTOR = 8
-"""`walk_batch` narrows the batch it iterates over by this factor once the walks still
-running fit in the narrower batch (once: every width is one more copy of the walk's
-body to compile)."""
+""""narrow": the narrower width is the batch's divided by this factor ..."""
 COMPACT_MIN = 8
-"""... if the narrower batch has at least this many lanes (below it saves nothing)."""
+"""... if it has at least this many lanes (below it saves nothing)."""
 
 
 def compaction_widths(n: int, factor: int | None = None, least: int | None = None) -> tuple[int, ...]:
-    """The batch widths `walk_batch` iterates at for a batch of n paths: (n, n // factor)
-    if n // factor >= least, else (n,) (static; defaults `COMPACT_FACTOR`, `COMPACT_MIN`)."""
+    """The batch widths "narrow" compaction iterates at for a batch of n paths: (n, n //
+    factor) if n // factor >= least, else (n,) (static; defaults `COMPACT_FACTOR`,
+    `COMPACT_MIN`)."""
     factor = COMPACT_FACTOR if factor is None else factor
     least = COMPACT_MIN if least is None else least
     return (n, n // factor) if n // factor >= least else (n,)
 
 
-def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, seed, pids, compact: bool = True):
+def body_does_nee(scene: Scene) -> bool:
+    """Whether the walk's body runs next-event estimation (static): to sphere lights and
+    the environment (`area_nee`), or to point and directional lights from a medium
+    bounded by a sphere or a plane."""
+    if area_nee(scene):
+        return True
+    if scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0] == 0:
+        return False
+    lay = layout(scene.structure)
+    return any(int(lay.kind[s]) in (0, 1) for s in np.flatnonzero(random_walk_slots(scene.structure)))
+
+
+def pool_width(scene: Scene, n: int) -> int:
+    """The lanes "pool" compaction iterates a batch of n walks at (static)."""
+    return min(n, POOL_LANES_NEE if body_does_nee(scene) else POOL_LANES)
+
+
+def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, seed, pids,
+               compaction: str = "auto"):
     """`walk` over a batch of paths (leading axis R), with compaction of finished walks.
 
-    The per-path `walk` under `vmap` is a batched `lax.while_loop`: every lane runs as
-    many iterations as the batch's longest walk (hundreds of events on milk_sphere, where
-    the mean is about 20), computing and discarding the finished lanes' iterations. Here
-    the loop runs at the full width only while more walks are running than fit in a
-    batch `COMPACT_FACTOR` times narrower; then the running walks are gathered into that
-    narrower batch (their carries, unchanged), iterated there until every walk has
-    ended, and scattered back (`compaction_widths`). Every path gets exactly the
-    iterations, and so the numbers, of `walk` (the same random numbers: they are indexed
-    by path and iteration): only the discarded work of finished lanes is skipped.
-    `compact=False` is the plain batched while_loop. Forward-mode derivatives pass (the
-    gathers' indices depend on the primal paths only)."""
+    The per-path `walk` under `vmap` is a batched `lax.while_loop` (``compaction="off"``):
+    every lane runs as many iterations as the batch's longest walk (hundreds of events
+    on milk_sphere, where the mean is about 20), computing and discarding the finished
+    lanes' iterations. With ``"pool"`` one while_loop iterates a narrow batch
+    (`pool_width`, 32 or 64 lanes): each iteration gathers that many running walks
+    (their carries, unchanged), steps them and scatters them back, until none runs; the
+    lanes are busy until fewer walks run than the narrow batch holds. With ``"narrow"``
+    the loop runs at the full width while more walks run than fit in the narrower
+    batch, then on those gathered into it (two copies of the walk's body to compile).
+    Every path gets exactly the iterations, and so the random numbers, of `walk` (they
+    are indexed by path and iteration): only the discarded work of finished lanes is
+    skipped; values agree to rounding (the programs are fused differently). Forward-mode
+    derivatives pass (the gathers' indices depend on the primal paths only). ``"auto"``
+    is "pool" where the body does next-event estimation (`body_does_nee`: a dear body,
+    whose idle lanes cost more than the loop's overhead per iteration), else "narrow"."""
+    if compaction not in COMPACTIONS:
+        raise ValueError(f"compaction must be one of {COMPACTIONS}, got {compaction!r}")
+    if compaction == "auto":
+        compaction = "pool" if body_does_nee(scene) else "narrow"
     start, active, body, finish = _walk_fns(scene, table, med, seed)
     vstart, vactive, vbody, vfinish = (jax.vmap(f) for f in (start, active, body, finish))
 
@@ -577,8 +614,10 @@ def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkSta
 
     c = vstart(st, ev, ws, pids)
     R = pids.shape[0]
-    widths = compaction_widths(R) if compact else (R,)
-    c = _narrowing_loop(c, vactive, masked, widths)
+    if compaction == "pool":
+        c = _pool_loop(c, vactive, masked, pool_width(scene, R))
+    else:
+        c = _narrowing_loop(c, vactive, masked, compaction_widths(R) if compaction == "narrow" else (R,))
     return vfinish(c)
 
 
@@ -596,6 +635,33 @@ def _narrowing_loop(c, vactive, masked, widths):
     return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b), c, sub)
 
 
+def _first_lanes(on, width: int):
+    """`width` distinct lane indices of the mask on (n,): the set lanes first, in order,
+    then the others (ranks from cumulative sums: O(n), no sort)."""
+    n = on.shape[0]
+    k = on.astype(jnp.int32)
+    r_on = jnp.cumsum(k) - 1
+    rank = jnp.where(on, r_on, r_on[-1] + jnp.cumsum(1 - k))
+    perm = jnp.zeros((n,), jnp.int32).at[rank].set(jnp.arange(n, dtype=jnp.int32), unique_indices=True)
+    return perm[:width]
+
+
+def _pool_loop(c, vactive, masked, width: int):
+    """One while_loop of `masked` at `width` lanes over the carry batch c (leading axis
+    n >= width): every iteration gathers up to `width` running lanes, steps them and
+    scatters them back, until none runs. One copy of the body in the program."""
+    n = jax.tree_util.tree_leaves(c)[0].shape[0]
+    if width >= n:
+        return jax.lax.while_loop(lambda c: jnp.any(vactive(c)), masked, c)
+
+    def body(c):
+        idx = _first_lanes(vactive(c), width)
+        sub = masked(jax.tree_util.tree_map(lambda a: a[idx], c))
+        return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b, unique_indices=True), c, sub)
+
+    return jax.lax.while_loop(lambda c: jnp.any(vactive(c)), body, c)
+
+
 def step(scene: Scene, table, st: Path, ev: Event, ws: WalkStats, seed, pid, b, random_step):
     """One bounce step of a camera path in a scene with random-walk media: the walk
     through the medium the path is in (if any), then `random_step` (whose emission a
@@ -609,11 +675,11 @@ def step(scene: Scene, table, st: Path, ev: Event, ws: WalkStats, seed, pid, b, 
 
 
 def step_batch(scene: Scene, table, st: Path, ev: Event, ws: WalkStats, seed, pids, b, random_step,
-               compact: bool | None = None):
+               compaction: str | None = None):
     """`step` over a batch of paths (leading axis R): the walks with compaction
-    (`walk_batch`), then `random_step` and the exclusion per path."""
-    compact = COMPACT if compact is None else compact
-    st, ev, ws = walk_batch(scene, table, media(scene), st, ev, ws, seed, pids, compact)
+    (`walk_batch`, `COMPACTION` by default), then `random_step` and the exclusion per path."""
+    compaction = COMPACTION if compaction is None else compaction
+    st, ev, ws = walk_batch(scene, table, media(scene), st, ev, ws, seed, pids, compaction)
 
     def rest(st, ev, ws, pid):
         nxt, ev = random_step(scene, table, st, ev, seed, pid, b)

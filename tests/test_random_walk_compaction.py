@@ -1,8 +1,9 @@
 """Compaction of finished walks (render/_random_walk.py `walk_batch`): it skips the
 iterations a batched while_loop spends on lanes whose walk has ended, and changes no
-path's numbers. Compared against the plain batched while_loop (`compact=False`), the
-same scene and key: the images are equal exactly, and so are the forward-mode
-derivatives the fitter uses (`jax.jvp` through the gathers and scatters)."""
+path's numbers. Both methods ("pool", the default, and "narrow") are compared against
+the plain batched while_loop ("off"), the same scene and key: the walks' counters are
+equal exactly, the images and the forward-mode derivatives the fitter uses (`jax.jvp`
+through the gathers and scatters) to rounding."""
 
 from __future__ import annotations
 
@@ -36,12 +37,12 @@ def _scene():
         return render.scene_from_dict(SCENE, dtype=jnp.float32)
 
 
-def _both(fn, monkeypatch):
-    """fn() traced with compaction off, then on (the setting is read when traced: caches
-    cleared so that the second is traced again)."""
+def _each(fn, monkeypatch, methods=("off", "pool", "narrow")):
+    """fn() traced with each compaction method (the setting is read when traced: caches
+    cleared so that each is traced again)."""
     out = []
-    for on in (False, True):
-        monkeypatch.setattr(rw, "COMPACT", on)
+    for m in methods:
+        monkeypatch.setattr(rw, "COMPACTION", m)
         jax.clear_caches()
         out.append(jax.tree_util.tree_map(np.asarray, fn()))
     jax.clear_caches()
@@ -54,13 +55,50 @@ def test_widths():
     assert rw.compaction_widths(32) == (32,)  # 4 lanes would save nothing
 
 
+def test_first_lanes_are_the_set_ones_in_order_then_the_others():
+    on = np.array([0, 1, 1, 0, 0, 1, 0, 1, 1, 0], bool)
+    for width in (1, 3, 5, 7, 10):
+        got = np.asarray(rw._first_lanes(jnp.asarray(on), width))
+        want = np.concatenate([np.flatnonzero(on), np.flatnonzero(~on)])[:width]
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(np.asarray(rw._first_lanes(jnp.zeros(4, bool), 2)), [0, 1])
+
+
+@pytest.mark.parametrize("width", [1, 3, 8, 40])
+def test_pool_loop_gives_every_lane_the_plain_loops_iterations(width):
+    """A toy walk: lane i runs n_i iterations, each of which mixes its value with the
+    iteration count (order matters). The pool loop at any width gives every lane the
+    plain batched loop's result exactly."""
+    n = jnp.asarray(np.random.default_rng(0).integers(0, 30, 40), jnp.int32)
+    c0 = (jnp.zeros(40, jnp.int32), jnp.arange(40, dtype=jnp.float32), n)
+
+    def vactive(c):
+        return c[0] < c[2]
+
+    def masked(c):
+        on = vactive(c)
+        new = (c[0] + 1, c[1] * 1.5 + c[0].astype(jnp.float32), c[2])
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(on, a, b), new, c)
+
+    plain = jax.lax.while_loop(lambda c: jnp.any(vactive(c)), masked, c0)
+    pooled = jax.jit(lambda c: rw._pool_loop(c, vactive, masked, width))(c0)
+    for a, b in zip(plain, pooled):
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
+    np.testing.assert_array_equal(np.asarray(pooled[0]), np.asarray(n))
+
+
+def test_an_unknown_method_is_refused():
+    with pytest.raises(ValueError, match=r"compaction must be one of \('auto', 'pool', 'narrow', 'off'\), got 'fast'"):
+        rw.walk_batch(None, None, None, None, None, None, None, jnp.zeros(4), "fast")
+
+
 @pytest.mark.slow
 def test_compaction_changes_no_number_nor_derivative(monkeypatch):
     """The image and the forward-mode derivatives (what the fitter's Jacobian is made of:
-    jvp along log sigma_s and log sigma_a, sampling frozen) with compaction equal those
-    without, to float32 rounding (the two programs are fused differently; measured: at
-    most 1 ulp), and the walk's counters exactly. Slow: compiles the jvp of the walk
-    twice (about 3 minutes on the loaded 2-core machine)."""
+    jvp along log sigma_s and log sigma_a, sampling frozen) with each compaction method
+    equal those without, to float32 rounding (the programs are fused differently;
+    measured: at most 1 ulp), and the walk's counters exactly. Slow: compiles the jvp of
+    the walk three times (minutes on the loaded 2-core machine)."""
     scene = _scene().with_frozen_sampling()
 
     def f(x):
@@ -71,13 +109,27 @@ def test_compaction_changes_no_number_nor_derivative(monkeypatch):
 
     x = jnp.log(jnp.asarray([2.0, 4.0, 8.0, 0.1, 0.2, 0.4], jnp.float32))
     v = jnp.asarray([1.0, -0.5, 0.25, 0.5, 1.0, -1.0], jnp.float32)
-    off, on = _both(lambda: jax.jit(lambda x, v: jax.jvp(f, (x,), (v,)))(x, v), monkeypatch)
+    off, *compacted = _each(lambda: jax.jit(lambda x, v: jax.jvp(f, (x,), (v,)))(x, v), monkeypatch)
     (img0, ev0, it0), (dimg0, _, _) = off
-    (img1, ev1, it1), (dimg1, _, _) = on
-    np.testing.assert_array_equal(ev1, ev0)
-    np.testing.assert_array_equal(it1, it0)
     assert ev0.max() > 4, "the test needs walks long enough to be compacted"
-    np.testing.assert_allclose(img1, img0, rtol=1e-6, atol=1e-7)
     scale = np.abs(dimg0).max()
     assert scale > 0
-    np.testing.assert_allclose(dimg1, dimg0, rtol=1e-5, atol=1e-6 * scale)
+    for (img1, ev1, it1), (dimg1, _, _) in compacted:
+        np.testing.assert_array_equal(ev1, ev0)
+        np.testing.assert_array_equal(it1, it0)
+        np.testing.assert_allclose(img1, img0, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(dimg1, dimg0, rtol=1e-5, atol=1e-6 * scale)
+
+
+def test_auto_pools_where_the_body_does_next_event_estimation():
+    """"auto": the pool where the walk's body estimates lights (the dear body), the
+    narrowing batch otherwise (benchmarks/random_walk_compaction.py measured both)."""
+    s = _scene()  # a point light outside the sphere: the body connects to it
+    assert rw.body_does_nee(s) and rw.pool_width(s, 4096) == rw.POOL_LANES_NEE
+    dark = dict(SCENE, lights=[{"type": "environment", "radiance": 0.3}])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sky = render.scene_from_dict(dark, dtype=jnp.float32)
+    assert not rw.body_does_nee(sky) and rw.pool_width(sky, 4096) == rw.POOL_LANES
+    assert rw.body_does_nee(sky.with_settings(walk_nee=True))  # the sky sampled from inside
+    assert rw.pool_width(sky, 16) == 16
