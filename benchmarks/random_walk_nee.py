@@ -24,10 +24,11 @@ import render
 args = [a for a in sys.argv[1:] if not a.startswith("--")]
 SPP_ON = int(args[0]) if args else 8
 SPP_OFF = int(args[1]) if len(args) > 1 else 32
-# chunk sizes (camera rays): the walk's while loop runs a chunk as long as its longest
-# walk, so every lane pays for the NEE until the chunk's longest walk ends: narrow chunks
-CHUNKS_ON = (16, 64)
-CHUNK_OFF = 64
+# chunk sizes (camera rays): a narrow chunk without compaction (the walk's while loop runs
+# a chunk as long as its longest walk), and wide ones with it (`_random_walk.walk_batch`:
+# the pool where NEE runs, the narrowing batch without it)
+CHUNKS_ON = (16, 1024)
+CHUNK_OFF = 1024
 
 aov = jax.jit(lambda s, k: render.render(s, k, aovs=True))
 
