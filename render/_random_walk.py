@@ -49,9 +49,10 @@ current coefficients, so a fixed-key render is a smooth function of sigma_a, sig
 g (Russian roulette uses the frozen weights too). Derivatives: forward mode (`jax.jvp`,
 what the fitter uses). The walk is a `lax.while_loop`, which reverse mode (`jax.grad`)
 cannot differentiate; memory stays bounded by the chunk whatever the path lengths.
-Under Whitted transport a batch's walks are compacted (`walk_batch`): one loop iterates
-a narrower batch fed with the walks still running, so that the finished ones stop
-costing iterations (the same numbers, path by path).
+Under Whitted transport a batch's walks are compacted (`walk_batch`), so that the
+finished ones stop costing iterations (the same numbers, path by path): a narrow pool
+fed with the walks still running where the walk's body does next-event estimation, a
+narrower batch once few run otherwise.
 """
 
 from __future__ import annotations
