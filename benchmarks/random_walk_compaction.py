@@ -2,11 +2,12 @@
 render of milk_sphere with each method ("off", "narrow", "pool"), for a few chunk sizes.
 
     python benchmarks/random_walk_compaction.py [SPP] [--chunks 64,256,1024] [--repeats 3]
-        [--methods off,narrow,pool] [--nee]
+        [--methods off,narrow,pool] [--nee] [--pool-lanes 16,32,64]
 
 milk_sphere with --sss-model random_walk at 24x24 (1/8 resolution), SPP camera samples per
 pixel (default 16), float32, one key; `--nee` turns on next-event estimation in the walk
-(`walk_nee`, the scene's sphere light). Per chunk size and method: compile time, the
+(`walk_nee`, the scene's sphere light); `--pool-lanes` gives "pool" rows at each of these
+widths instead of the default one. Per chunk size and method: compile time, the
 median of `--repeats` renders (the methods interleaved, so that the machine's load hits
 them alike), scattering events per second, and the largest difference from the first
 method's image (compaction changes no path's numbers: rounding expected).
@@ -31,6 +32,7 @@ def main():
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--methods", default="off,narrow,pool")
     p.add_argument("--nee", action="store_true")
+    p.add_argument("--pool-lanes", default=None, help="comma-separated pool widths (lanes)")
     args = p.parse_args()
     if args.quick:
         args.chunks, args.repeats = "64", 1
@@ -41,6 +43,16 @@ def main():
     import render._random_walk as rw
 
     methods = args.methods.split(",")
+    if args.pool_lanes:  # "pool" at each width: methods "pool:16", "pool:32", ...
+        lanes = [int(n) for n in args.pool_lanes.split(",")]
+        methods = [x for m in methods for x in ([f"pool:{n}" for n in lanes] if m == "pool" else [m])]
+
+    default_lanes = (rw.POOL_LANES, rw.POOL_LANES_NEE)
+
+    def use(m):  # the method (and the pool's width) for the next trace
+        name, _, n = m.partition(":")
+        rw.COMPACTION = name
+        rw.POOL_LANES, rw.POOL_LANES_NEE = (int(n), int(n)) if n else default_lanes
     print(machine_line())
     print(f"milk_sphere, random walk{' with NEE' if args.nee else ''}, 24x24, {args.spp} spp; widths: "
           f"narrow: chunk then chunk / {rw.COMPACT_FACTOR} (at least {rw.COMPACT_MIN} lanes); pool: "
@@ -54,14 +66,14 @@ def main():
                                   **extra).with_camera(width=24, height=24)
         fns, comp, imgs, ev = {}, {}, {}, {}
         for m in methods:
-            rw.COMPACTION = m  # read when the render is traced: compile each ahead of time, caches cleared
+            use(m)  # compile each ahead of time, caches cleared
             jax.clear_caches()
             t0 = time.perf_counter()
             fns[m] = jax.jit(lambda s, k: render.render(s, k, aovs=True)).lower(scene, jax.random.key(0)).compile()
             out = jax.block_until_ready(fns[m](scene, jax.random.key(0)))
             comp[m] = time.perf_counter() - t0
             ev[m] = float(np.mean(out["walk_events"]))
-        rw.COMPACTION = "pool"
+        use("auto")
         jax.clear_caches()
         times = {m: [] for m in methods}
         for _ in range(args.repeats):
@@ -73,10 +85,12 @@ def main():
         for m in methods:
             t = float(np.median(times[m]))
             diff = float(np.max(np.abs(imgs[m] - imgs[methods[0]])))
+            use(m)
             widths = {"off": (chunk,), "narrow": rw.compaction_widths(chunk),
-                      "pool": (rw.pool_width(scene, chunk),)}[m]
+                      "pool": (rw.pool_width(scene, chunk),)}[m.partition(":")[0]]
             print(f"| {chunk} | {m} | {', '.join(map(str, widths))} | {comp[m]:.0f} | {t:.2f} | "
                   f"{ev[m]:.1f} | {ev[m] * 24 * 24 * args.spp / t:.3g} | {diff:.1e} |", flush=True)
+        use("auto")
 
 
 if __name__ == "__main__":

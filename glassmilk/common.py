@@ -355,6 +355,26 @@ def stdout_gone(known: bool = False) -> bool:
     return True
 
 
+def _from_interrupt(e: BaseException) -> bool:
+    """Whether e comes from Ctrl-C: a KeyboardInterrupt raised while C code called back
+    into Python (NumPy asking a JAX type for its dtype, say) surfaces as the error that
+    code reports, with the KeyboardInterrupt as its cause or context."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
+
+
+def _interrupted(args) -> int:
+    if "render._progress" in sys.modules:
+        sys.modules["render._progress"].stop()  # a computation may still be running and reporting
+    print(f"glassmilk {args.command}: interrupted", file=sys.stderr)
+    return 130
+
+
 def run(parser: argparse.ArgumentParser, argv=None) -> int:
     """Parse argv and run the chosen subcommand with the exit-status contract: 0 on
     success, 2 on bad input (one line on stderr), 1 on an internal error (one line, and
@@ -365,7 +385,9 @@ def run(parser: argparse.ArgumentParser, argv=None) -> int:
     printed after it) stay.
 
     Ctrl-C during compilation or one block of the compiled render is handled when XLA's
-    call returns: Python raises KeyboardInterrupt in the main thread between bytecodes only."""
+    call returns: Python raises KeyboardInterrupt in the main thread between bytecodes only.
+    Where it lands in Python code that C code called, the error C reports for it (a
+    SystemError) counts as the interrupt (`_from_interrupt`)."""
     try:
         args = parser.parse_args(argv)
     except SystemExit:  # --help / --version printed, or a usage error
@@ -381,6 +403,8 @@ def run(parser: argparse.ArgumentParser, argv=None) -> int:
         stdout_gone(known=True)
         return 141
     except ValueError as e:  # UsageError, SceneError, ImageError, FitError and the library's checks
+        if _from_interrupt(e):
+            return _interrupted(args)
         print(f"glassmilk {args.command}: error: {e}", file=sys.stderr)
         return 2
     except MemoryError:
@@ -388,11 +412,10 @@ def run(parser: argparse.ArgumentParser, argv=None) -> int:
               file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        if "render._progress" in sys.modules:
-            sys.modules["render._progress"].stop()  # a computation may still be running and reporting
-        print(f"glassmilk {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return _interrupted(args)
     except Exception as e:  # internal errors
+        if _from_interrupt(e):
+            return _interrupted(args)
         if os.environ.get("GLASSMILK_DEBUG", "") not in ("", "0"):
             import traceback
 

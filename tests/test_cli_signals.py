@@ -167,6 +167,40 @@ def test_interrupt_inside_the_write_removes_the_temp_file(tmp_path, capsys, monk
     assert sorted(os.listdir(tmp_path)) == ["tiny.png", "tiny.toml"]
 
 
+def test_interrupt_inside_a_callback_from_c_code_is_an_interrupt(tmp_path, capsys, monkeypatch):
+    """Ctrl-C that lands in Python code called from C (NumPy asking a JAX type for its
+    dtype, once seen in CI) surfaces as C's SystemError with the KeyboardInterrupt as its
+    cause: still status 130 and one line, no "internal error"; the old image stays."""
+    scene = _tiny_scene(tmp_path)
+    out = tmp_path / "tiny.png"
+    out.write_bytes(b"previous image bytes")
+
+    def interrupted_in_c(tmp, spec, pixels):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as e:
+            raise SystemError("<function _ScalarMeta.__numpy_dtype__> returned a result with an exception set") from e
+
+    monkeypatch.setattr(_image_io, "_write_oiio", interrupted_in_c)
+    assert main(["render", scene, "-o", str(out), "-q", "--spp", "1"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "glassmilk render: interrupted", err
+    assert out.read_bytes() == b"previous image bytes"
+    assert sorted(os.listdir(tmp_path)) == ["tiny.png", "tiny.toml"]
+
+
+def test_an_internal_error_without_an_interrupt_is_still_one(tmp_path, capsys, monkeypatch):
+    def broken(tmp, spec, pixels):
+        try:
+            raise KeyError("x")
+        except KeyError as e:
+            raise SystemError("returned a result with an exception set") from e
+
+    monkeypatch.setattr(_image_io, "_write_oiio", broken)
+    assert main(["render", _tiny_scene(tmp_path), "-o", str(tmp_path / "t.png"), "-q", "--spp", "1"]) == 1
+    assert "internal error: SystemError" in capsys.readouterr().err
+
+
 def _closed_stdout(cmd, buffered: bool, timeout: float = 120.0):
     """Run cmd with stdout a pipe whose read end is closed at once (`cmd | head -c 0`):
     the child's first write to stdout, or its flush, gets EPIPE. (status, stderr)."""
