@@ -303,7 +303,7 @@ def _sphere_solve(x, center, radius, eta, e1, y2, distant, branch=0):
     grid = alpha_s * jnp.linspace(-1.0, 1.0, N_GRID + 1, dtype=x.dtype)
     # the Newton iteration wants g increasing; branch may be traced (`sphere_point_all`
     # maps over both: one copy of the solve in the program)
-    sign = 1.0 - 2.0 * branch if isinstance(branch, int) else (1 - 2 * branch).astype(x.dtype)
+    sign = jnp.asarray(1 - 2 * branch, x.dtype)
 
     def path_and_slope(phi, prm, _f=path_and_slope):
         L, g = _f(phi, prm)

@@ -126,6 +126,12 @@ def area_nee(scene: Scene) -> bool:
         return False
     if scene.sphere_lights.radius.shape[0] == 0 and not scene.has_environment:
         return False
+    return _connectable(scene)
+
+
+def _connectable(scene: Scene) -> bool:
+    """Whether some random-walk medium is bounded by a sphere or a plane, where `_nee`
+    finds the refracted connection (static)."""
     lay = layout(scene.structure)
     return any(int(lay.kind[s]) in (0, 1) for s in np.flatnonzero(random_walk_slots(scene.structure)))
 
@@ -573,8 +579,7 @@ def body_does_nee(scene: Scene) -> bool:
         return True
     if scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0] == 0:
         return False
-    lay = layout(scene.structure)
-    return any(int(lay.kind[s]) in (0, 1) for s in np.flatnonzero(random_walk_slots(scene.structure)))
+    return _connectable(scene)
 
 
 def pool_width(scene: Scene, n: int) -> int:
