@@ -167,6 +167,21 @@ def cache_dir(args) -> str | None:
     return d
 
 
+def program_dir(args) -> str | None:
+    """Where `glassmilk render` keeps its compiled programs (`render._program_cache`):
+    `programs/` inside the compilation cache's directory, or None when the cache is off
+    or the render runs over several processes (which use JAX's compilation cache).
+
+    Where the program cache is used, JAX's compilation cache is not: a program that JAX
+    read from its cache does not serialize whole (jaxlib 0.10: the copy loads, then fails
+    with "Function ... not found" when it runs), so the program stored here is always one
+    compiled in this process."""
+    d = cache_dir(args)
+    if d is None or distributed_request(args) is not None:
+        return None
+    return os.path.join(d, "programs")
+
+
 def _enable_cache(path: str) -> None:
     """JAX's persistent compilation cache in `path`, for every program (no minimum compile
     time). Safe for concurrent processes: JAX names each entry by its program's hash and
@@ -221,14 +236,16 @@ def _atomic_puts() -> None:
 ALL_DEVICES_COMMANDS = ("render", "bench")  # where a CPU gets one host device per core
 
 
-def setup_jax(args) -> None:
+def setup_jax(args, *, jax_cache: bool = True) -> None:
     """Set JAX up for a command, after its flags and scene were checked: the compilation
     cache (`cache_dir`), float64, and the devices. The rule for devices is
     `render.render`'s: --devices N uses N of JAX's devices, none given uses all of them.
     On a CPU, `render` and `bench` first ask XLA for one host device per core
     (``os.cpu_count()``; XLA reads the flag when its backend starts, so in a process that
     already started JAX it is the devices there are); on a GPU machine JAX has every GPU.
-    Sets ``args.devices`` to the number used."""
+    Sets ``args.devices`` to the number used. ``jax_cache=False``: JAX's persistent
+    compilation cache stays off (`glassmilk render` keeps its program in the program
+    cache instead, `program_dir`)."""
     devices = getattr(args, "devices", None)
     if devices is not None and devices < 1:
         raise UsageError(f"--devices must be >= 1, got {devices}")
@@ -246,7 +263,7 @@ def setup_jax(args) -> None:
             os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={want}".strip()
     import jax
 
-    cache = cache_dir(args) if getattr(args, "use_cache", True) else None
+    cache = cache_dir(args) if getattr(args, "use_cache", True) and jax_cache else None
     if cache:
         _enable_cache(cache)
     if getattr(args, "float64", False):

@@ -150,10 +150,15 @@ class Progress:
         self.start = None
         self.last = -1e9
 
-    def compiled(self, seconds: float, cached: bool) -> None:
+    def compiled(self, seconds: float, cached: bool | str) -> None:
+        """`cached`: "program" (loaded from the program cache, not traced), True (traced,
+        then read from JAX's compilation cache) or False (compiled)."""
         if self.enabled:
-            how = " (from the compilation cache)" if cached else ""
-            print(f"  compiled in {seconds:.1f} s{how}", file=sys.stderr)
+            if cached == "program":
+                print(f"  loaded the compiled program in {seconds:.1f} s (from the program cache)", file=sys.stderr)
+            else:
+                how = " (from the compilation cache)" if cached else ""
+                print(f"  compiled in {seconds:.1f} s{how}", file=sys.stderr)
         self.start = time.perf_counter()
 
     def __call__(self, done: int, total: int) -> None:
@@ -186,7 +191,8 @@ def cmd_render(args) -> int:
     itemsize = 8 if args.float64 else 4
     check_pixels_fit(checked.width, checked.height, itemsize, views, ext)
 
-    common.setup_jax(args)
+    programs = common.program_dir(args)
+    common.setup_jax(args, jax_cache=programs is None)
     import numpy as np
 
     from render import BlockRender, write_exr_layers, write_image
@@ -202,15 +208,16 @@ def cmd_render(args) -> int:
               f"light_samples {s.light_samples}, sss_samples {s.sss_samples}, sampler {s.sampler}, "
               f"branching {s.branching}, {args.devices} device(s){_processes()}; compiling ...", file=sys.stderr)
     progress = Progress(enabled=not args.quiet)
-    import jax
+    from render import key_from_seed
 
-    key = jax.random.key(s.seed)
+    key = key_from_seed(s.seed)  # jax.random.key(s.seed), without compiling
     t0 = time.perf_counter()
-    job = BlockRender(scene, key, aovs=bool(views), devices=args.devices, compile=False)
+    job = BlockRender(scene, key, aovs=bool(views), devices=args.devices, compile=False,
+                      program_cache=programs)
     _CACHE_HITS[0] = 0  # from here on: the render's own program
     job.compile()
     _check_memory(job, scene, itemsize, views, ext)
-    progress.compiled(job.compile_seconds, cached=_CACHE_HITS[0] > 0)
+    progress.compiled(job.compile_seconds, cached="program" if job.from_program_cache else _CACHE_HITS[0] > 0)
     out = job.run(progress)
     out = dict(out) if views else {"beauty": out}
     if views:

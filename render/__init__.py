@@ -11,6 +11,7 @@ _NAMES = {
     "_blocks": ("BlockRender", "resolve_devices"),
     "_loader": ("DipoleValidityWarning", "SceneError", "SceneWarning", "check_scene", "load_scene", "scene_from_dict"),
     "_scene": ("RenderSettings", "check_path_ids"),
+    "_sampling": ("key_from_seed",),
     "_scene_tree": ("Scene",),
     "_bench": ("BenchResult", "bench", "format_result"),
     "_trace": ("camera_sample_ray", "format_tree", "plot_tree", "trace_pixel", "trace_ray"),

@@ -19,6 +19,7 @@ numbers depend on the pixel and sample index only.
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import equinox as eqx
@@ -26,8 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _program_cache
 from ._integrator import _render_pixels, chunk_layout, chunk_size, n_steps
-from ._sampling import seed_from_key
+from ._sampling import key_from_seed, seed_from_key
 from ._scene import MAX_PATH_IDS, Scene, check_path_ids  # noqa: F401 (re-exported)
 
 def resolve_devices(devices: int | None) -> int:
@@ -94,16 +96,22 @@ class BlockRender:
     (camera rays per chunk, the scene's or the automatic one) and `rays_per_pixel` (the
     fewest camera rays a chunk holds: one pixel's).
 
+    `program_cache`: a directory of compiled programs (`render._program_cache`; the
+    command line passes one inside its compilation cache). The program is loaded from it
+    when an earlier process stored the same one, without tracing
+    (`from_program_cache` is then True and `compile_seconds` the load's time), and stored
+    there after compiling otherwise. None (the default): trace and compile.
+
     Under JAX's distributed runtime (`render.distributed.initialize`) every process
     constructs and runs the same BlockRender; `devices` then counts the devices of every
     process, and `run` returns the whole image on each of them."""
 
     def __init__(self, scene: Scene, key=None, *, aovs: bool = False, devices: int | None = None,
-                 blocks: int = 32, compile: bool = True):
+                 blocks: int = 32, compile: bool = True, program_cache=None):
         cam = scene.camera
         check_path_ids(cam.width, cam.height, scene.settings.spp)
         self.scene = scene
-        self.key = jax.random.key(scene.settings.seed) if key is None else key
+        self.key = key_from_seed(scene.settings.seed) if key is None else key
         self.aovs = aovs
         self.n_devices = resolve_devices(devices)
         self.ppc, nchunks = chunk_layout(scene, self.n_devices)
@@ -115,15 +123,34 @@ class BlockRender:
         # blocks of whole chunks: chunk c of device d covers the same pixels in every layout
         self.n_pixels = cam.width * cam.height
         t0 = time.perf_counter()
-        start = jnp.zeros((), jnp.uint32)
+        start = jax.device_put(np.zeros((), np.uint32))  # (jnp.zeros compiles a program)
         n, ppc, nb = self.n_devices, self.ppc, self.nb
+        args = (scene, self.key, start)
+        self._compiled = None
+        self._lowered = None
+        self.memory_bytes = 0
+        self.from_program_cache = False
+        self._program_dir = None if program_cache is None else os.fspath(program_cache)
+        self._program_key = None
+        plain = _program_cache.eligible(args)
+        if self._program_dir is not None and plain:
+            self._program_key = _program_cache.program_key(args, ("BlockRender", aovs, n, ppc, nb))
+            loaded = _program_cache.load(self._program_dir, self._program_key, args)
+            if loaded is not None:
+                self._compiled = loaded
+                self.from_program_cache = True
+                self.lower_seconds = self.compile_seconds = time.perf_counter() - t0
+                self._memory()
+                return
         from ._integrator import compiler_options
 
-        fn = eqx.filter_jit(lambda sc, k, st: _block(sc, k, st, aovs, n, ppc, nb), compiler_options=compiler_options() or None)
-        self._lowered = fn.lower(scene, self.key, start)
+        body = lambda sc, k, st: _block(sc, k, st, aovs, n, ppc, nb)  # noqa: E731
+        options = compiler_options() or None
+        # every leaf an array (any scene the loader makes): a plain jit, whose compiled
+        # program the program cache can store; otherwise equinox's filter
+        fn = jax.jit(body, compiler_options=options) if plain else eqx.filter_jit(body, compiler_options=options)
+        self._lowered = fn.lower(*args)
         self.lower_seconds = time.perf_counter() - t0
-        self._compiled = None
-        self.memory_bytes = 0
         if compile:
             self.compile()
 
@@ -132,14 +159,24 @@ class BlockRender:
         sets `compile_seconds` (tracing included) and `memory_bytes`."""
         if self._compiled is None:
             t0 = time.perf_counter()
-            self._compiled = self._lowered.compile()
+            if self._program_key is None:
+                self._compiled = self._lowered.compile()
+            else:
+                with _program_cache.fresh_compile() as fresh:
+                    self._compiled = self._lowered.compile()
+                if fresh():
+                    _program_cache.store(self._program_dir, self._program_key, self._compiled)
             self.compile_seconds = self.lower_seconds + time.perf_counter() - t0
-            try:
-                ma = self._compiled.compiled.memory_analysis()
-                self.memory_bytes = int(ma.temp_size_in_bytes + ma.output_size_in_bytes + ma.argument_size_in_bytes)
-            except Exception:  # pragma: no cover - a backend without the analysis
-                self.memory_bytes = 0
+            self._memory()
         return self
+
+    def _memory(self) -> None:
+        try:
+            compiled = getattr(self._compiled, "compiled", self._compiled)  # equinox's wraps JAX's
+            ma = compiled.memory_analysis()
+            self.memory_bytes = int(ma.temp_size_in_bytes + ma.output_size_in_bytes + ma.argument_size_in_bytes)
+        except Exception:  # pragma: no cover - a backend without the analysis
+            self.memory_bytes = 0
 
     def _call(self, i: int):
         start = jnp.asarray(min(i * self.pixels_per_block, MAX_PATH_IDS - 1), jnp.uint32)

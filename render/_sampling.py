@@ -44,6 +44,21 @@ def uniform(seed, path, dim, dtype):
     return to_unit(hash3(seed, path, dim), dtype)
 
 
+def key_from_seed(seed: int):
+    """``jax.random.key(seed)``, the same key, made without compiling anything where it
+    can be: for JAX's default generator (threefry2x32) and a seed in [0, 2**32) its data
+    is [0, seed], put on the device as it is (``jax.random.key`` compiles two small
+    programs the first time, 0.1 s of a warm start). Any other seed or generator:
+    ``jax.random.key(seed)``."""
+    import numpy as np
+
+    seed = int(seed)
+    if jax.config.jax_default_prng_impl == "threefry2x32" and 0 <= seed < 2**32:
+        data = jax.device_put(np.array([0, seed], np.uint32))
+        return jax.random.wrap_key_data(data, impl="threefry2x32")
+    return jax.random.key(seed)
+
+
 def seed_from_key(key) -> jnp.ndarray:
     """A uint32 seed word from a jax.random key (typed or raw uint32[2])."""
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):

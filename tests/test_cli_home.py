@@ -315,17 +315,19 @@ def test_depth_png_is_scaled_by_a_percentile_recorded_in_the_file(tmp_path):
 
 # -- the compilation cache -----------------------------------------------------------------------
 def test_compilation_cache_cold_then_warm(tmp_path):
-    """The first render on an empty cache compiles and stores the program; the next
-    process loads it from the cache (and says so) and writes the same image."""
+    """The first render on an empty cache compiles and stores the program (in the program
+    cache, not JAX's: a program read from JAX's cache does not serialize whole); the next
+    process loads it without tracing (and says so) and writes the same image."""
     scene = _tiny(tmp_path)
     env = _env(GLASSMILK_CACHE_DIR=str(tmp_path / "cache"))
     cold = _run("render", scene, "-o", str(tmp_path / "c.exr"), "--spp", "1", env=env)
     assert cold.returncode == 0 and "compiled in" in cold.stderr, cold.stderr
-    assert "(from the compilation cache)" not in cold.stderr
-    entries = os.listdir(tmp_path / "cache")
-    assert any(e.endswith("-cache") for e in entries) and not [e for e in entries if e.endswith(".tmp")]
+    assert "(from the" not in cold.stderr
+    entries = os.listdir(tmp_path / "cache" / "programs")
+    assert len([e for e in entries if e.endswith(".program")]) == 1 and not [e for e in entries if e.endswith(".tmp")]
+    assert not [e for e in os.listdir(tmp_path / "cache") if e.endswith("-cache")]  # JAX's cache unused
     warm = _run("render", scene, "-o", str(tmp_path / "w.exr"), "--spp", "1", env=env)
-    assert warm.returncode == 0 and "(from the compilation cache)" in warm.stderr, warm.stderr
+    assert warm.returncode == 0 and "(from the program cache)" in warm.stderr, warm.stderr
     assert np.array_equal(render.read_image(str(tmp_path / "w.exr")), render.read_image(str(tmp_path / "c.exr")))
 
 
@@ -345,8 +347,8 @@ def test_compilation_cache_shared_by_concurrent_processes_and_turned_off(tmp_pat
     assert all(p.returncode == 0 for p in procs), results
     a, b = (render.read_image(str(tmp_path / f"c{i}.exr")) for i in range(2))
     assert np.array_equal(a, b)
-    entries = os.listdir(cache)
-    assert any(e.endswith("-cache") for e in entries) and not [e for e in entries if e.endswith(".tmp")]
+    entries = os.listdir(cache / "programs")
+    assert any(e.endswith(".program") for e in entries) and not [e for e in entries if e.endswith(".tmp")]
     off = tmp_path / "off"
     for extra, flags in (({}, ["--no-cache"]), ({"GLASSMILK_NO_CACHE": "1"}, [])):
         out = _run("render", scene, "-o", str(tmp_path / "n.exr"), "-q", "--spp", "1", *flags,
