@@ -5,10 +5,22 @@ only place where tone mapping / sRGB encoding happens:
 
 * ``.exr``            float32 linear, written as is (times ``2**exposure``);
 * ``.png``, ``.jpg``  8-bit sRGB: scaled by ``2**exposure``, clipped to [0, 1], encoded
-                      with colour-science's sRGB inverse EOTF and rounded.
+                      with OpenImageIO's colour management ("linear" to "sRGB", the
+                      IEC 61966-2-1 inverse EOTF) and rounded.
 
 Reading inverts this: EXR/HDR are returned as stored, PNG/JPEG are decoded from sRGB to
-linear.  Writes are atomic: the image is written to a temporary file in the target's
+linear with colour-science (`srgb_decode`).
+
+The write's encoding is OpenImageIO's because colour-science takes 1-3 s to import (it
+imports its plotting module, and matplotlib with it), most of a warm `glassmilk render`
+that writes a PNG. OpenImageIO's transform (float32, with its own power function) is within
+1e-5 of colour-science's exact `srgb_encode` (largest difference 9.8e-6, near the linear
+toe, on a ramp of 2e6 values), so a stored code is round(255 x srgb_encode(x)) except
+where that value lies within 0.003 of a half code, where it may be one code off (0.05 %
+of the ramp's values; `tests/test_image_io.py`). Where an exact encoding matters, write an
+EXR, or encode with `srgb_encode`.
+
+Writes are atomic: the image is written to a temporary file in the target's
 directory and moved onto the target with :func:`os.replace`, so an interrupted or failed
 write never leaves a truncated image behind (an existing file is either replaced whole or
 left untouched).
@@ -67,6 +79,17 @@ def srgb_encode(linear) -> np.ndarray:
     colour = _colour()
     with colour.domain_range_scale("reference"):
         return np.asarray(colour.cctf_encoding(np.asarray(linear, dtype=np.float64), function="sRGB"))
+
+
+def _srgb_oiio(linear) -> np.ndarray:
+    """sRGB-encoded values of linear ``linear`` (any shape, float), by OpenImageIO's
+    colour management: float32, within 1e-5 of `srgb_encode` (see the module's text)."""
+    a = np.ascontiguousarray(np.asarray(linear, np.float32))
+    flat = a.reshape(1, -1, 1)
+    out = oiio.ImageBufAlgo.colorconvert(oiio.ImageBuf(flat), "linear", "sRGB")
+    if out.has_error:  # pragma: no cover - an OpenImageIO without its built-in sRGB
+        raise ImageError(f"OpenImageIO could not encode sRGB: {out.geterror()}")
+    return out.get_pixels(oiio.FLOAT).reshape(a.shape)
 
 
 def srgb_decode(encoded) -> np.ndarray:
@@ -221,7 +244,8 @@ def write_image(path, rgb, *, exposure: float = 0.0, attributes: Mapping[str, st
 
     * ``.exr``: float32 linear, values scaled by ``2**exposure``;
     * ``.png`` / ``.jpg`` / ``.jpeg``: 8-bit sRGB; values are scaled by ``2**exposure``,
-      clipped to [0, 1], sRGB-encoded with colour-science and rounded to uint8.
+      clipped to [0, 1], sRGB-encoded with OpenImageIO (within 1e-5 of `srgb_encode`, see
+      the module's text) and rounded to uint8.
 
     Raises :class:`ImageError` for an unknown extension, a wrong shape, NaN/Inf pixels,
     a missing or non-writable directory, or any OpenImageIO failure.  The write is
@@ -248,11 +272,11 @@ def write_image(path, rgb, *, exposure: float = 0.0, attributes: Mapping[str, st
         spec.channelnames = ("R", "G", "B")
         spec.attribute("compression", "zip")
     else:
-        # encoded in blocks of rows, so the float64 sRGB transform never holds the whole image
+        # encoded in blocks of rows, so the float sRGB transform never holds the whole image
         pixels = np.empty((h, w, 3), np.uint8)
         for y0 in range(0, h, _ENCODE_ROWS):
             block = np.clip(np.asarray(a[y0:y0 + _ENCODE_ROWS], np.float64) * scale, 0.0, 1.0)
-            pixels[y0:y0 + _ENCODE_ROWS] = np.clip(np.round(srgb_encode(block) * 255.0), 0, 255).astype(np.uint8)
+            pixels[y0:y0 + _ENCODE_ROWS] = np.clip(np.round(_srgb_oiio(block) * 255.0), 0, 255).astype(np.uint8)
         spec = oiio.ImageSpec(w, h, 3, "uint8")
         spec.channelnames = ("R", "G", "B")
         spec.attribute("oiio:ColorSpace", "sRGB")

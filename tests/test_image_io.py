@@ -123,8 +123,13 @@ def test_png_round_trip_within_one_code_value(tmp_path):
     write_image(p, rgb)
     spec, raw = _oiio_read(p)
     assert spec.format == oiio.TypeDesc("uint8") and spec.nchannels == 3
-    # The stored bytes are round(255 * srgb(x)), computed with the plain formula.
-    np.testing.assert_array_equal(raw, np.round(255 * _reference_srgb(rgb)).astype(np.uint8))
+    # The stored bytes are round(255 * srgb(x)), computed with the plain formula, except
+    # where that value lies within 0.003 of a half code (OpenImageIO's encoding is within
+    # 1e-5 of the exact one): there one code either way.
+    exact = 255 * _reference_srgb(rgb)
+    near_half = np.abs(exact - np.floor(exact) - 0.5) < 0.003
+    diff = raw.astype(int) - np.round(exact).astype(int)
+    assert np.all(diff[~near_half] == 0) and np.all(np.abs(diff) <= 1)
     back = read_image(p)
     assert back.dtype == np.float32 and back.shape == rgb.shape
     # Within half a code value in encoded units (rounding), well within 1/255.
@@ -134,6 +139,24 @@ def test_png_round_trip_within_one_code_value(tmp_path):
     # Dark values are much more precise in linear units.
     dark = rgb < 0.05
     assert np.abs(back - rgb)[dark].max() < 0.25 / 255
+
+
+def test_png_encoding_is_colour_sciences_within_1e5():
+    """The write's sRGB encoding (OpenImageIO's) against colour-science's exact one
+    (`srgb_encode`) and the plain formula, on a dense ramp of [0, 1] and the toe: within
+    1e-5 everywhere, so the 8-bit codes differ only where the exact value is within 0.003
+    of a half code (a gamma-2.2 curve, or the toe's slope wrong, is off by far more)."""
+    from render._image_io import _srgb_oiio
+
+    x = np.concatenate([np.linspace(0.0, 1.0, 200_001), np.linspace(0.0, 0.01, 20_001)])
+    got = _srgb_oiio(x).astype(np.float64)
+    exact = srgb_encode(x)
+    np.testing.assert_allclose(exact, _reference_srgb(x), rtol=1e-12, atol=1e-15)
+    assert np.abs(got - exact).max() < 1e-5
+    codes, want = np.round(255 * got), np.round(255 * exact)
+    frac = 255 * exact - np.floor(255 * exact)
+    assert np.all((codes == want) | (np.abs(frac - 0.5) < 0.003))
+    assert np.abs(codes - want).max() <= 1 and (codes != want).mean() < 1e-3
 
 
 def test_png_clips_and_applies_exposure(tmp_path):
@@ -460,9 +483,10 @@ def test_read_exr_layers_rejects_unknown_grouping(tmp_path):
 
 
 def test_exr_files_do_not_import_colour_science(tmp_path):
-    """colour-science is imported where an sRGB transform is needed (a PNG's write), not
-    for an EXR's write and read: its import takes 1-3 s (it imports matplotlib), which a
-    command that writes an EXR would otherwise pay."""
+    """colour-science is imported where its sRGB transform is needed (a PNG's read), not
+    for an EXR's write and read nor a PNG's write (OpenImageIO encodes it): its import
+    takes 1-3 s (it imports matplotlib), which a command that writes an image would
+    otherwise pay."""
     import subprocess
     import sys
 
@@ -474,6 +498,8 @@ def test_exr_files_do_not_import_colour_science(tmp_path):
         "assert np.array_equal(read_image(sys.argv[1]), img)\n"
         "assert 'colour' not in sys.modules, 'an EXR write or read imported colour-science'\n"
         "write_image(sys.argv[2], img)\n"
+        "assert 'colour' not in sys.modules, 'a PNG write imported colour-science'\n"
+        "read_image(sys.argv[2])\n"
         "assert 'colour' in sys.modules\n"
     )
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
