@@ -502,8 +502,18 @@ def _fits(name, value, dtype, source, where) -> None:
         _fail(source, where, f"{name} = {_show(np.asarray(value).tolist())} rounds to 0 in {dtype.name}")
 
 
-def _stack(rows: list[tuple[str, dict]], fields: dict[str, tuple[int, ...]], dtype, source):
-    """Stack the (where, params) rows of one kind into arrays of `dtype`, one per field."""
+def _device(values, dtype):
+    """A JAX array of `values` in `dtype`, converted by NumPy first: a plain copy to the
+    device (`jax.device_put`), where ``jnp.asarray`` compiles a small program for each new
+    shape (7 of them, 0.13 s, for a small scene: a warm start's time)."""
+    import jax
+
+    return jax.device_put(np.asarray(values, dtype=dtype))
+
+
+def _stack(rows: list[tuple[str, dict]], fields: dict[str, tuple[int, ...]], dtype, source, host: bool = False):
+    """Stack the (where, params) rows of one kind into arrays of `dtype`, one per field
+    (NumPy arrays with ``host=True``)."""
     out = {}
     for name, shape in fields.items():
         if rows:
@@ -512,9 +522,7 @@ def _stack(rows: list[tuple[str, dict]], fields: dict[str, tuple[int, ...]], dty
             arr = np.stack([np.broadcast_to(np.asarray(r[name], np.float64), shape) for _, r in rows])
         else:
             arr = np.zeros((0, *shape))
-        import jax.numpy as jnp
-
-        out[name] = jnp.asarray(arr, dtype=dtype)
+        out[name] = np.asarray(arr, dtype) if host else _device(arr, dtype)
     return out
 
 
@@ -750,8 +758,8 @@ def _scene_from_dict(data, source, dtype, overrides, sss_model=None, build=True,
 
     scene = Scene(
         camera=Camera(
-            eye=jnp.asarray(cam["eye"], dtype), look_at=jnp.asarray(cam["look_at"], dtype),
-            up=jnp.asarray(cam["up"], dtype), fov=jnp.asarray(cam["fov"], dtype),
+            eye=_device(cam["eye"], dtype), look_at=_device(cam["look_at"], dtype),
+            up=_device(cam["up"], dtype), fov=_device(cam["fov"], dtype),
             width=cam["width"], height=cam["height"],
         ),
         spheres=Spheres(**stack(shape_rows["sphere"], {"center": (3,), "radius": ()})),
@@ -760,7 +768,8 @@ def _scene_from_dict(data, source, dtype, overrides, sss_model=None, build=True,
         point_lights=PointLights(**stack(light_rows["point"], {"position": (3,), "intensity": (3,)})),
         directional_lights=DirectionalLights(**stack(_beam_rows(light_rows["directional"]), _directional_fields(light_rows["directional"]))),
         sphere_lights=SphereLights(**stack(light_rows["sphere"], {"center": (3,), "radius": (), "radiance": (3,)})),
-        environment=Environment(radiance=stack(env, {"radiance": (3,)})["radiance"][0] if env else jnp.zeros(3, dtype)),
+        environment=Environment(radiance=_device(
+            _stack(env, {"radiance": (3,)}, dtype, source, host=True)["radiance"][0] if env else np.zeros(3), dtype)),
         diffuse=Diffuse(**stack(mat_rows["diffuse"], {"albedo": (3,), "checker_albedo": (3,), "checker_size": ()})),
         mirror=Mirror(**stack(mat_rows["mirror"], {"reflectance": (3,)})),
         dielectric=Dielectric(**stack(mat_rows["dielectric"], {"ior": (), "absorption": (3,)})),
