@@ -240,3 +240,19 @@ def test_closed_stdout_during_help_is_quiet(buffered):
     rc, err = _closed_stdout(_cli("render", "--help"), buffered, timeout=60)
     _assert_quiet(err)
     assert rc == (141 if buffered else 0), f"status {rc}; stderr:\n{err}"
+
+
+@pytest.mark.parametrize("status", [0, 2, 1])
+def test_console_script_without_teardown_flushes_and_keeps_the_status(status):
+    """Once JAX has started, `entry` ends the process with os._exit (no interpreter
+    teardown): what was printed to a pipe still arrives, and the status is the command's."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    code = ("import sys, jax, glassmilk.__main__ as m\n"
+            f"m.main = lambda: (print('out line'), print('err line', file=sys.stderr), {status})[-1]\n"
+            "assert m._no_teardown_needed()\n"
+            "m.entry()\n"
+            "print('not reached')\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PYTHONPATH": root})
+    assert r.returncode == status, r.stderr
+    assert r.stdout == "out line\n" and r.stderr.strip().endswith("err line"), (r.stdout, r.stderr)
