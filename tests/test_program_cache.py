@@ -68,9 +68,10 @@ def test_key_is_the_structure_not_the_numbers(tmp_path):
     assert pc.program_key(_args(_scene(tmp_path, "d", width="10")), static) != key
     assert pc.program_key(_args(base), ("BlockRender", True, 1, 8, 1)) != key
     # another dtype of a leaf
+    # (the test processes run with float64: the loader's leaves are float64)
+    assert any(x.dtype == jnp.float64 for x in jax.tree_util.tree_leaves(base))
     sc32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32) if x.dtype == jnp.float64 else x, base)
-    if any(x.dtype == jnp.float64 for x in jax.tree_util.tree_leaves(base)):
-        assert pc.program_key(_args(sc32), static) != key
+    assert pc.program_key(_args(sc32), static) != key
     assert pc.eligible(_args(base))
     assert not pc.eligible((base, 1.5))  # a Python number would be baked into the program
 
