@@ -68,17 +68,16 @@ def depth_scale(depth) -> float:
 
 
 def view_png(name: str, img):
-    """Linear values to show for a debugging view in a PNG (before sRGB encoding), and the
-    metadata to record with it."""
+    """The display values (sRGB-encoded, in [0, 1]) of a debugging view for its PNG, and
+    the metadata to record with it: the PNG stores them as they are (`write_image`'s
+    ``encoded=True``)."""
     import numpy as np
 
-    from render import srgb_decode
-
     if name == "normal":
-        return srgb_decode(np.clip((img + 1) / 2, 0, 1)), {}
+        return np.clip((img + 1) / 2, 0, 1), {}
     if name == "depth":
         top = depth_scale(img)
-        return (np.repeat(srgb_decode(np.clip(np.nan_to_num(img / top, posinf=1.0), 0, 1)), 3, axis=-1),
+        return (np.repeat(np.clip(np.nan_to_num(img / top, posinf=1.0), 0, 1), 3, axis=-1),
                 {"glassmilk:depth_scale": f"{top:.9g}",
                  "ImageDescription": f"depth / {top:.6g} scene units (white: the {DEPTH_PERCENTILE:g}th percentile "
                                      f"of the depths of hit pixels; brighter is farther)"})
@@ -88,10 +87,10 @@ def view_png(name: str, img):
         palette = rng.uniform(0.15, 1.0, size=(max(int(ids.max()) + 2, 2), 3))
         out = palette[ids + 1]
         out[ids < 0] = 0
-        return srgb_decode(out), {}
+        return out, {}
     if name == "fresnel":
-        return np.repeat(srgb_decode(np.clip(img, 0, 1)), 3, axis=-1), {}
-    return img, {}
+        return np.repeat(np.clip(img, 0, 1), 3, axis=-1), {}
+    raise ValueError(f"view_png: {name!r} is not a scaled view ({', '.join(VIEWS_SCALED)})")
 
 
 def _host_bytes_per_pixel(itemsize: int, views: list[str], ext: str) -> int:
@@ -218,6 +217,9 @@ def cmd_render(args) -> int:
     job.compile()
     _check_memory(job, scene, itemsize, views, ext)
     progress.compiled(job.compile_seconds, cached="program" if job.from_program_cache else _CACHE_HITS[0] > 0)
+    if job.store_error and not args.quiet:
+        print(f"  note: the compiled program was not kept for the next run: {job.store_error} "
+              f"(--no-cache or GLASSMILK_CACHE_DIR to choose)", file=sys.stderr)
     out = job.run(progress)
     out = dict(out) if views else {"beauty": out}
     if views:
@@ -241,7 +243,7 @@ def cmd_render(args) -> int:
         for v in views:
             if v in VIEWS_SCALED:
                 shown, meta = view_png(v, out[v])
-                write_image(f"{stem}_{v}.png", shown, attributes=meta)
+                write_image(f"{stem}_{v}.png", shown, attributes=meta, encoded=True)
             else:
                 write_image(f"{stem}_{v}.png", out[v], exposure=args.exposure)
         print(f"wrote {stem}_aov.exr and {len(views)} PNG views ({', '.join(views)})")

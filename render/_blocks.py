@@ -101,6 +101,8 @@ class BlockRender:
     when an earlier process stored the same one, without tracing
     (`from_program_cache` is then True and `compile_seconds` the load's time), and stored
     there after compiling otherwise. None (the default): trace and compile.
+    `store_error`: why a compiled program could not be stored there (an unwritable
+    directory, ...), None when it was stored or nothing was to be stored.
 
     Under JAX's distributed runtime (`render.distributed.initialize`) every process
     constructs and runs the same BlockRender; `devices` then counts the devices of every
@@ -130,6 +132,7 @@ class BlockRender:
         self._lowered = None
         self.memory_bytes = 0
         self.from_program_cache = False
+        self.store_error = None
         self._program_dir = None if program_cache is None else os.fspath(program_cache)
         self._program_key = None
         plain = _program_cache.eligible(args)
@@ -165,7 +168,7 @@ class BlockRender:
                 with _program_cache.fresh_compile() as fresh:
                     self._compiled = self._lowered.compile()
                 if fresh():
-                    _program_cache.store(self._program_dir, self._program_key, self._compiled)
+                    self.store_error = _program_cache.store(self._program_dir, self._program_key, self._compiled)
             self.compile_seconds = self.lower_seconds + time.perf_counter() - t0
             self._memory()
         return self

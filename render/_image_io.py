@@ -237,7 +237,8 @@ def _remove_quietly(p: str) -> None:
 _ENCODE_ROWS = 256
 
 
-def write_image(path, rgb, *, exposure: float = 0.0, attributes: Mapping[str, str] | None = None) -> None:
+def write_image(path, rgb, *, exposure: float = 0.0, attributes: Mapping[str, str] | None = None,
+                encoded: bool = False) -> None:
     """Write linear Rec.709 radiance ``rgb`` of shape (H, W, 3) to ``path``.
 
     The format follows the extension (case-insensitive):
@@ -245,7 +246,9 @@ def write_image(path, rgb, *, exposure: float = 0.0, attributes: Mapping[str, st
     * ``.exr``: float32 linear, values scaled by ``2**exposure``;
     * ``.png`` / ``.jpg`` / ``.jpeg``: 8-bit sRGB; values are scaled by ``2**exposure``,
       clipped to [0, 1], sRGB-encoded with OpenImageIO (within 1e-5 of `srgb_encode`, see
-      the module's text) and rounded to uint8.
+      the module's text) and rounded to uint8. With ``encoded=True`` the values are
+      display values already (a debugging view, a colour map): clipped to [0, 1] and
+      rounded to uint8 as they are, without the sRGB encoding (not for ``.exr``).
 
     Raises :class:`ImageError` for an unknown extension, a wrong shape, NaN/Inf pixels,
     a missing or non-writable directory, or any OpenImageIO failure.  The write is
@@ -260,6 +263,8 @@ def write_image(path, rgb, *, exposure: float = 0.0, attributes: Mapping[str, st
     if not np.isfinite(exposure):
         raise ImageError(f"{path}: exposure must be finite, got {exposure!r}")
     _check_finite(path, a, "image")
+    if encoded and ext == ".exr":
+        raise ImageError(f"{path}: encoded=True writes display values to an 8-bit file; an EXR holds linear values")
     scale = 2.0 ** float(exposure)
     h, w = a.shape[:2]
 
@@ -276,7 +281,8 @@ def write_image(path, rgb, *, exposure: float = 0.0, attributes: Mapping[str, st
         pixels = np.empty((h, w, 3), np.uint8)
         for y0 in range(0, h, _ENCODE_ROWS):
             block = np.clip(np.asarray(a[y0:y0 + _ENCODE_ROWS], np.float64) * scale, 0.0, 1.0)
-            pixels[y0:y0 + _ENCODE_ROWS] = np.clip(np.round(_srgb_oiio(block) * 255.0), 0, 255).astype(np.uint8)
+            shown = block if encoded else _srgb_oiio(block)
+            pixels[y0:y0 + _ENCODE_ROWS] = np.clip(np.round(shown * 255.0), 0, 255).astype(np.uint8)
         spec = oiio.ImageSpec(w, h, 3, "uint8")
         spec.channelnames = ("R", "G", "B")
         spec.attribute("oiio:ColorSpace", "sRGB")

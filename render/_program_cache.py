@@ -138,32 +138,33 @@ def load(directory, key: str, args):
     return compiled
 
 
-def store(directory, key: str, compiled, *, max_entries: int = MAX_ENTRIES) -> bool:
-    """Write `compiled` (a `jax.stages.Compiled`) as the entry for `key`; True when it was
-    written. A program that cannot be serialized, or a directory that cannot be written,
-    stores nothing (the render goes on). Keeps the newest `max_entries` entries."""
+def store(directory, key: str, compiled, *, max_entries: int = MAX_ENTRIES) -> str | None:
+    """Write `compiled` (a `jax.stages.Compiled`) as the entry for `key`. Returns None when
+    it was written, otherwise why not (a program that cannot be serialized, a directory
+    that cannot be written: nothing is stored and the render goes on). Keeps the newest
+    `max_entries` entries."""
     from jax.experimental import serialize_executable
 
     directory = os.fspath(directory)
     try:
         executable, _, out_tree = serialize_executable.serialize(compiled)
         data = pickle.dumps({"format": FORMAT, "key": key, "executable": executable, "out_tree": out_tree})
-    except Exception:
-        return False
+    except Exception as e:
+        return f"the program could not be serialized ({type(e).__name__}: {e})"
     tmp = os.path.join(directory, f".{key}.{os.getpid()}.tmp")
     try:
         os.makedirs(directory, exist_ok=True)
         with open(tmp, "wb") as f:
             f.write(data)
         os.replace(tmp, os.path.join(directory, key + SUFFIX))
-    except OSError:
+    except OSError as e:
         try:
             os.unlink(tmp)
         except OSError:
             pass
-        return False
+        return f"{directory} cannot be written ({e.strerror or e})"
     _prune(directory, max_entries)
-    return True
+    return None
 
 
 _HITS = [0]

@@ -331,6 +331,20 @@ def test_compilation_cache_cold_then_warm(tmp_path):
     assert np.array_equal(render.read_image(str(tmp_path / "w.exr")), render.read_image(str(tmp_path / "c.exr")))
 
 
+def test_program_that_cannot_be_kept_is_reported(tmp_path, monkeypatch, capsys):
+    """A cache directory that cannot be written (here: under a plain file) does not stop
+    the render; the command line says that the program was not kept and where."""
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    monkeypatch.delenv("GLASSMILK_NO_CACHE", raising=False)
+    monkeypatch.setenv("GLASSMILK_CACHE_DIR", str(blocker / "cache"))
+    out = tmp_path / "u.exr"
+    assert main(["render", GLASS, "-o", str(out), "--spp", "1", "--resolution", "8x6"]) == 0
+    err = capsys.readouterr().err
+    assert "not kept for the next run" in err and str(blocker) in err, err
+    assert render.read_image(str(out)).shape == (6, 8, 3)
+
+
 @pytest.mark.slow
 def test_compilation_cache_shared_by_concurrent_processes_and_turned_off(tmp_path):
     """Two renders started at once on an empty cache both succeed with the same image and

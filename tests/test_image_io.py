@@ -482,6 +482,20 @@ def test_read_exr_layers_rejects_unknown_grouping(tmp_path):
         read_exr_layers(p)
 
 
+def test_encoded_png_stores_the_display_values_as_they_are(tmp_path):
+    """write_image(encoded=True) stores round(255 v) for display values v (no sRGB
+    transfer function on the way), clipped to [0, 1]; an EXR refuses it."""
+    v = np.linspace(-0.1, 1.1, 4 * 5 * 3).reshape(4, 5, 3)
+    p = tmp_path / "v.png"
+    write_image(p, v, encoded=True)
+    inp = oiio.ImageInput.open(str(p))
+    codes = inp.read_image(format="uint8")
+    inp.close()
+    np.testing.assert_array_equal(np.asarray(codes).reshape(4, 5, 3), np.round(np.clip(v, 0, 1) * 255).astype(np.uint8))
+    with pytest.raises(ImageError, match=r"v\.exr.*linear"):
+        write_image(tmp_path / "v.exr", v, encoded=True)
+
+
 def test_exr_files_do_not_import_colour_science(tmp_path):
     """colour-science is imported where its sRGB transform is needed (a PNG's read), not
     for an EXR's write and read nor a PNG's write (OpenImageIO encodes it): its import
@@ -499,6 +513,10 @@ def test_exr_files_do_not_import_colour_science(tmp_path):
         "assert 'colour' not in sys.modules, 'an EXR write or read imported colour-science'\n"
         "write_image(sys.argv[2], img)\n"
         "assert 'colour' not in sys.modules, 'a PNG write imported colour-science'\n"
+        "from glassmilk.render import view_png\n"
+        "shown, _ = view_png('normal', np.full((2, 3, 3), 0.5, np.float32))\n"
+        "write_image(sys.argv[2], shown, encoded=True)\n"
+        "assert 'colour' not in sys.modules, 'a debugging view PNG imported colour-science'\n"
         "read_image(sys.argv[2])\n"
         "assert 'colour' in sys.modules\n"
     )

@@ -114,7 +114,7 @@ def test_damaged_entry_is_a_miss_and_is_replaced(tmp_path):
 def test_store_keeps_the_newest_entries(tmp_path):
     compiled = jax.jit(lambda x: x * 2 + 1).lower(jnp.ones(3)).compile()
     for i, k in enumerate(("k0", "k1", "k2")):
-        assert pc.store(tmp_path, k, compiled, max_entries=2)
+        assert pc.store(tmp_path, k, compiled, max_entries=2) is None
         os.utime(tmp_path / f"{k}{pc.SUFFIX}", (1000 + i, 1000 + i))
     pc._prune(str(tmp_path), 2)
     assert sorted(os.listdir(tmp_path)) == ["k1.program", "k2.program"]
@@ -133,6 +133,7 @@ def test_unwritable_directory_stores_nothing_and_renders(tmp_path):
     a = _scene(tmp_path, "a")
     job = BlockRender(a, jax.random.key(0), devices=1, program_cache=blocker / "programs")
     assert not job.from_program_cache and job.run().shape == (6, 8, 3)
+    assert job.store_error and str(blocker) in job.store_error, job.store_error
 
 
 def test_fresh_compile_turns_jax_cache_off_and_on_again():
