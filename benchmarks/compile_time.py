@@ -3,10 +3,13 @@
     python benchmarks/compile_time.py                          # main against this tree
     python benchmarks/compile_time.py --old REV_OR_DIR --new REV_OR_DIR [--rounds 3]
     python benchmarks/compile_time.py --scenes milk_sphere glass_sphere --scale 0.25
+    python benchmarks/compile_time.py --old . --new-flags=--xla_backend_optimization_level=0
 
 `--old` / `--new` name a git revision of this repository (exported with `git archive`
 to a temporary directory) or a directory holding a checkout (another worktree); the
-defaults are `main` and this tree. Every measurement is a fresh process with
+defaults are `main` and this tree. `--old-flags` / `--new-flags` give one side extra
+XLA_FLAGS (the same tree under two XLA settings: `--old . --new-flags=...`; otherwise
+XLA_FLAGS is cleared for both). Every measurement is a fresh process with
 PYTHONPATH set to that tree: it loads the scene with its own [render] settings (spp,
 light_samples, sss_samples, ...), the camera scaled by `--scale` in each direction
 (default 1/8: compile time does not depend on the resolution, render time does),
@@ -72,8 +75,10 @@ def tree_of(spec: str | None, tmp: str, label: str) -> str:
     return out
 
 
-def measure(tree: str, scene: str, scale: float, repeat: int, npy: str) -> dict:
+def measure(tree: str, scene: str, scale: float, repeat: int, npy: str, flags: str = "") -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
+    if flags:
+        env["XLA_FLAGS"] = flags
     env["PYTHONPATH"] = tree
     r = subprocess.run([sys.executable, "-c", WORKER, scene, str(scale), str(repeat), npy], env=env, cwd=tree,
                        capture_output=True, text=True)
@@ -91,6 +96,8 @@ def main():
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--repeat", type=int, default=3, help="renders per measurement (median)")
     p.add_argument("--scale", type=float, default=0.125, help="camera resolution scale (default 1/8)")
+    p.add_argument("--old-flags", default="", help="XLA_FLAGS of the old side's processes (default none)")
+    p.add_argument("--new-flags", default="", help="XLA_FLAGS of the new side's processes (default none)")
     a = p.parse_args()
     import numpy as np
 
@@ -108,7 +115,7 @@ def main():
                 order = ("old", "new") if rnd % 2 == 0 else ("new", "old")
                 for which in order:
                     npy = os.path.join(tmp, f"{which}.npy")
-                    res = measure(trees[which], s, a.scale, a.repeat, npy)
+                    res = measure(trees[which], s, a.scale, a.repeat, npy, getattr(a, which + "_flags"))
                     rows[C.stem(s)][which].append(res)
                     imgs[which] = np.load(npy)
                     print(f"round {rnd + 1} {C.stem(s)} {which}: compile {res['compile_s']:.2f} s "
@@ -117,7 +124,8 @@ def main():
                 rows[C.stem(s)]["diff"].append(d)
         load1 = os.getloadavg()[0]
     med = lambda rs, k: statistics.median(r[k] for r in rs)  # noqa: E731
-    lines = [f"old: {a.old}, new: {a.new or 'this tree'}; {a.rounds} rounds, medians; load average {load0:.1f} at the "
+    label = lambda name, flags: name + (f" (XLA_FLAGS {flags})" if flags else "")  # noqa: E731
+    lines = [f"old: {label(a.old, a.old_flags)}, new: {label(a.new or 'this tree', a.new_flags)}; {a.rounds} rounds, medians; load average {load0:.1f} at the "
              f"start, {load1:.1f} at the end ({(time.time() - t_start) / 60:.1f} min); {C.machine_line()}", "",
              "| scene | size | compile old | compile new | new/old | compile CPU old | compile CPU new | new/old "
              "| render old | render new | new/old | max abs(new - old) |",
@@ -134,7 +142,7 @@ def main():
     with open(os.path.join(C.OUT, "compile_time.md"), "w") as f:
         f.write(table + "\n")
     with open(os.path.join(C.OUT, "compile_time.json"), "w") as f:
-        json.dump({"old": a.old, "new": a.new, "rows": rows}, f, indent=1)
+        json.dump({"old": a.old, "new": a.new, "old_flags": a.old_flags, "new_flags": a.new_flags, "rows": rows}, f, indent=1)
 
 
 if __name__ == "__main__":
