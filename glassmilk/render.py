@@ -219,7 +219,7 @@ def cmd_render(args) -> int:
     progress.compiled(job.compile_seconds, cached="program" if job.from_program_cache else _CACHE_HITS[0] > 0)
     if job.store_error and not args.quiet:
         print(f"  note: the compiled program was not kept for the next run: {job.store_error} "
-              f"(--no-cache or GLASSMILK_CACHE_DIR to choose)", file=sys.stderr)
+              f"(GLASSMILK_CACHE_DIR=DIR moves the cache, --no-cache turns it off)", file=sys.stderr)
     out = job.run(progress)
     out = dict(out) if views else {"beauty": out}
     if views:
