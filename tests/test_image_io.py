@@ -494,6 +494,14 @@ def test_encoded_png_stores_the_display_values_as_they_are(tmp_path):
     np.testing.assert_array_equal(np.asarray(codes).reshape(4, 5, 3), np.round(np.clip(v, 0, 1) * 255).astype(np.uint8))
     with pytest.raises(ImageError, match=r"v\.exr.*linear"):
         write_image(tmp_path / "v.exr", v, encoded=True)
+    # the README's example: a normal view's x = 0 (and -1, +1) as codes 128 (0, 255)
+    from glassmilk.render import view_png
+
+    n = np.array([[[0.0, -1.0, 1.0]]])
+    write_image(tmp_path / "n.png", view_png("normal", n)[0], encoded=True)
+    inp = oiio.ImageInput.open(str(tmp_path / "n.png"))
+    np.testing.assert_array_equal(np.asarray(inp.read_image(format="uint8")).reshape(3), [128, 0, 255])
+    inp.close()
 
 
 def test_exr_files_do_not_import_colour_science(tmp_path):
