@@ -14,7 +14,9 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import signal
 import sys
+import threading
 import warnings
 
 # colour-science warns at import when matplotlib is missing ("Matplotlib related API
@@ -385,6 +387,34 @@ def _from_interrupt(e: BaseException) -> bool:
     return False
 
 
+_SIGINT = [False]  # Ctrl-C came during this command
+
+
+def _on_sigint(signum, frame):
+    """SIGINT: remember it, then interrupt as Python's own handler does."""
+    _SIGINT[0] = True
+    raise KeyboardInterrupt
+
+
+def _unraisable(hook):
+    """`sys.unraisablehook` that drops a KeyboardInterrupt after Ctrl-C: Python ignores an
+    exception raised inside a callback such as JAX's garbage-collection hook, and prints it
+    with a traceback; the interrupt is handled at the next `check_interrupted`."""
+    def unraisable(u):
+        if not (_SIGINT[0] and isinstance(u.exc_value, KeyboardInterrupt)):
+            hook(u)
+    return unraisable
+
+
+def check_interrupted() -> None:
+    """Raise KeyboardInterrupt if Ctrl-C came earlier in the command but was swallowed on
+    its way: raised inside a callback whose exceptions Python ignores (JAX's garbage-collection
+    callback, during tracing). A command calls this before it writes an output, so that
+    after Ctrl-C it writes nothing."""
+    if _SIGINT[0]:
+        raise KeyboardInterrupt
+
+
 def _interrupted(args) -> int:
     if "render._progress" in sys.modules:
         sys.modules["render._progress"].stop()  # a computation may still be running and reporting
@@ -404,15 +434,34 @@ def run(parser: argparse.ArgumentParser, argv=None) -> int:
     Ctrl-C during compilation or one block of the compiled render is handled when XLA's
     call returns: Python raises KeyboardInterrupt in the main thread between bytecodes only.
     Where it lands in Python code that C code called, the error C reports for it (a
-    SystemError) counts as the interrupt (`_from_interrupt`)."""
+    SystemError) counts as the interrupt (`_from_interrupt`); where Python swallows it (in
+    a garbage-collection callback), the command stops at its next `check_interrupted`,
+    before it writes anything."""
     try:
         args = parser.parse_args(argv)
     except SystemExit:  # --help / --version printed, or a usage error
         if stdout_gone():
             return 141
         raise
+    _SIGINT[0] = False
+    restore = None
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler and \
+            threading.current_thread() is threading.main_thread():  # not ignored (a background job)
+        restore = sys.unraisablehook
+        signal.signal(signal.SIGINT, _on_sigint)
+        sys.unraisablehook = _unraisable(restore)
+    try:
+        return _run(args)
+    finally:
+        if restore is not None:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            sys.unraisablehook = restore
+
+
+def _run(args) -> int:
     try:
         status = int(args.func(args) or 0)
+        check_interrupted()
         if stdout_gone():  # a closed pipe shows here when stdout is buffered, not at exit
             return 141
         return status

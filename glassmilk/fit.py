@@ -131,6 +131,7 @@ def cmd_fit(args) -> int:
                         mask_object=args.mask_object, **keywords)
     elapsed = time.perf_counter() - t0
     print(res.summary())
+    common.check_interrupted()
     write_fitted_toml(args.output, res, source=args.scene)
     print(f"wrote {args.output}")
     if args.report:

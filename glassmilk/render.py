@@ -233,6 +233,7 @@ def cmd_render(args) -> int:
     if not np.all(np.isfinite(img)):
         bad = int(np.sum(~np.isfinite(img)))
         raise RuntimeError(f"the render produced {bad} non-finite values")
+    common.check_interrupted()
     write_image(args.output, img, exposure=args.exposure)
     print(f"wrote {args.output} ({cam.width}x{cam.height}) in {elapsed:.2f} s "
           f"({job.compile_seconds:.2f} s of it compiling)")

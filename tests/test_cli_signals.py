@@ -167,6 +167,36 @@ def test_interrupt_inside_the_write_removes_the_temp_file(tmp_path, capsys, monk
     assert sorted(os.listdir(tmp_path)) == ["tiny.png", "tiny.toml"]
 
 
+class _SwallowsCtrlC:
+    """Ctrl-C arriving while Python runs a finaliser (as in JAX's garbage-collection
+    callback during tracing, once seen in the test run): the KeyboardInterrupt is raised
+    inside it, and Python ignores it (printing it with a traceback)."""
+
+    def __del__(self):
+        signal.raise_signal(signal.SIGINT)
+
+
+def test_an_interrupt_that_python_swallows_still_stops_the_command(tmp_path, capsys, monkeypatch):
+    """The swallowed Ctrl-C during the render: the command still exits 130 with its one
+    line, prints no traceback and writes nothing (it is checked before the write)."""
+    import render
+
+    scene = _tiny_scene(tmp_path)
+    out = tmp_path / "tiny.png"
+    run = render.BlockRender.run
+
+    def run_after_a_swallowed_interrupt(self, *a, **k):
+        _SwallowsCtrlC()  # dropped at once: its finaliser runs here
+        return run(self, *a, **k)
+
+    monkeypatch.setattr(render.BlockRender, "run", run_after_a_swallowed_interrupt)
+    with _sigint_not_ignored():
+        assert main(["render", scene, "-o", str(out), "-q", "--spp", "1"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "glassmilk render: interrupted", err
+    assert not out.exists() and sorted(os.listdir(tmp_path)) == ["tiny.toml"]
+
+
 def test_interrupt_inside_a_callback_from_c_code_is_an_interrupt(tmp_path, capsys, monkeypatch):
     """Ctrl-C that lands in Python code called from C (NumPy asking a JAX type for its
     dtype, once seen in CI) surfaces as C's SystemError with the KeyboardInterrupt as its
