@@ -18,6 +18,7 @@ import dataclasses
 import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -28,6 +29,18 @@ INF = jnp.inf
 
 def dot(a, b):
     return jnp.sum(a * b, axis=-1)
+
+
+def _dot3(a, b):
+    """`dot` of 3-vectors (last axis 3), written out as two adds. The ray-shape queries
+    below use it: XLA's CPU backend ends a fusion at every reduction, and with `jnp.sum`
+    each dot product of an intersection split its elementwise code into separate passes
+    over the rays. Written out, milk_sphere renders 1.8-1.9x faster and glass_sphere 1.3x
+    (docs/benchmarks.md "Where the time goes"). `normalize` and the shading code keep
+    `dot`: written out there, they compiled 10-25 % slower for no gain."""
+    p = a * b
+    part = jax.lax.index_in_dim
+    return part(p, 0, -1, False) + part(p, 1, -1, False) + part(p, 2, -1, False)
 
 
 def safe_sqrt(x):
@@ -63,11 +76,11 @@ def _roots(b, c, disc):
 def sphere_hits(o, d, s: Spheres):
     """Entry/exit t of the line o + t d (d unit) with each sphere; parts are 0."""
     f = o[None, :] - s.center  # (N, 3)
-    b = f @ d
+    b = _dot3(f, d[None, :])
     perp = f - b[:, None] * d[None, :]
     r2 = s.radius * s.radius
-    disc = r2 - dot(perp, perp)
-    c = dot(f, f) - r2
+    disc = r2 - _dot3(perp, perp)
+    c = _dot3(f, f) - r2
     t0, t1 = _roots(b, c, disc)
     zero = jnp.zeros(t0.shape, jnp.int32)
     return t0, t1, zero, zero
@@ -79,13 +92,13 @@ def sphere_normal(p, s: Spheres, idx):
 
 def sphere_inside(p, s: Spheres):
     f = p[None, :] - s.center
-    return dot(f, f) < s.radius * s.radius
+    return _dot3(f, f) < s.radius * s.radius
 
 
 # -- planes ----------------------------------------------------------------------------
 def plane_hits(o, d, s: Planes):
-    denom = s.normal @ d
-    num = dot(s.point - o[None, :], s.normal)
+    denom = _dot3(s.normal, d[None, :])
+    num = _dot3(s.point - o[None, :], s.normal)
     ok = jnp.abs(denom) > 0
     t = jnp.where(ok, num / jnp.where(ok, denom, 1), INF)
     zero = jnp.zeros(t.shape, jnp.int32)
@@ -97,14 +110,14 @@ def plane_normal(p, s: Planes, idx):
 
 
 def plane_inside(p, s: Planes):
-    return dot(p[None, :] - s.point, s.normal) < 0
+    return _dot3(p[None, :] - s.point, s.normal) < 0
 
 
 def plane_uv(p, s: Planes, idx):
     rel = p - s.point[idx]
     u_axis = s.u_axis[idx]
     v_axis = jnp.cross(s.normal[idx], u_axis)
-    return dot(rel, u_axis), dot(rel, v_axis)
+    return _dot3(rel, u_axis), _dot3(rel, v_axis)
 
 
 # -- capped cylinders ------------------------------------------------------------------
@@ -119,16 +132,16 @@ def cylinder_hits(o, d, s: Cylinders):
     """
     a = s.axis
     rel = o[None, :] - s.base
-    oz = dot(rel, a)
-    dz = a @ d
+    oz = _dot3(rel, a)
+    dz = _dot3(a, d[None, :])
     op = rel - oz[:, None] * a
     dp = d[None, :] - dz[:, None] * a
-    A = dot(dp, dp)
-    B = dot(op, dp)
+    A = _dot3(dp, dp)
+    B = _dot3(op, dp)
     r2 = s.radius * s.radius
     cr = jnp.cross(op, dp)
-    disc = A * r2 - dot(cr, cr)  # = B^2 - A C, without the cancellation
-    C = dot(op, op) - r2
+    disc = A * r2 - _dot3(cr, cr)  # = B^2 - A C, without the cancellation
+    C = _dot3(op, op) - r2
     # the infinite cylinder: roots of A t^2 + 2 B t + C = 0
     sq = safe_sqrt(disc)
     q = -(B + jnp.where(B >= 0, sq, -sq))
@@ -157,16 +170,16 @@ def cylinder_hits(o, d, s: Cylinders):
 def cylinder_normal(p, s: Cylinders, idx, part):
     a = s.axis[idx]
     rel = p - s.base[idx]
-    radial = rel - dot(rel, a)[..., None] * a
+    radial = rel - _dot3(rel, a)[..., None] * a
     n_side = normalize(radial)
     return jnp.where((part == 0)[..., None], n_side, jnp.where((part == 1)[..., None], -a, a))
 
 
 def cylinder_inside(p, s: Cylinders):
     rel = p[None, :] - s.base
-    z = dot(rel, s.axis)
+    z = _dot3(rel, s.axis)
     radial = rel - z[:, None] * s.axis
-    return (z > 0) & (z < s.height) & (dot(radial, radial) < s.radius * s.radius)
+    return (z > 0) & (z < s.height) & (_dot3(radial, radial) < s.radius * s.radius)
 
 
 # -- static layout of slots ------------------------------------------------------------

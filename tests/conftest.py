@@ -119,6 +119,25 @@ SLOW_BY_BUDGET = {
     "tests/test_gradients.py::test_glass_ior_gradients_match_finite_differences[1.02]",
     "tests/test_fit_photo.py::test_cli_fits_the_nuisances_of_a_photograph",
     "tests/test_random_walk.py::test_frozen_sampling_gradients_match_same_key_differences",
+    # when the ray-shape queries were written out (render/_geometry.py `_dot3`: renders
+    # 1.3-1.9x faster, compiles up to ~15 % slower) the default run went to 11.2 min here:
+    "tests/test_gradients.py::test_glass_ior_gradients_match_finite_differences[2.4]",
+    "tests/test_gradients.py::test_gradient_is_finite_wherever_the_value_is[sigma_a_1e-9]",
+    "tests/test_gradients.py::test_gradient_is_finite_wherever_the_value_is[sigma_a_0]",
+    "tests/test_gradients.py::test_gradient_is_finite_wherever_the_value_is[thin_sigma_s_1e-4]",
+    "tests/test_gradients.py::test_gradient_is_finite_wherever_the_value_is[forward_g_0.95]",
+    "tests/test_gradients.py::test_gradient_is_finite_wherever_the_value_is[backward_g_-0.9]",
+    "tests/test_gradients.py::test_gradient_is_finite_wherever_the_value_is[index_matched_ior_1]",
+    "tests/test_gradients.py::test_gradient_is_finite_wherever_the_value_is[ior_1_plus_1e-9]",
+    "tests/test_gradients.py::test_gradient_is_finite_wherever_the_value_is[dense_sigma_s_1e3]",
+    "tests/test_physics_fixes.py::test_single_scattering_under_a_glass_layer_differs_from_air_by_the_fresnel_factors[0.0-0.0]",
+    "tests/test_physics_fixes.py::test_single_scattering_under_a_glass_layer_differs_from_air_by_the_fresnel_factors[35.0-50.0]",
+    "tests/test_extremes.py::test_translucent_extremes_finite_values_and_gradients[float64-1e-07-1.0-None]",
+    "tests/test_extremes.py::test_translucent_extremes_finite_values_and_gradients[float64-0.01-0.05-0.1]",
+    "tests/test_render_forward.py::test_white_furnace_tree_is_exact[False]",
+    "tests/test_path_random_walk.py::test_frozen_sampling_gradient_matches_same_key_differences",
+    "tests/test_path_random_walk.py::test_non_scattering_walk_is_absorbing_glass_under_path_transport[inside-1.0]",
+    "tests/test_path_random_walk.py::test_without_diffuse_surfaces_path_and_whitted_agree",
 }
 
 
