@@ -154,16 +154,18 @@ def test_the_render_compiler_options_give_the_same_image(name):
     """The CPU render program's compiler options (`_integrator.COMPILER_OPTIONS`: XLA's
     elemental fusion emitters, which compile faster) against XLA's default
     MLIR fusion emitters, same key: glass_sphere the same float32 image bit for bit;
-    milk_sphere equal within float32 rounding (here 4 of 144 values differed by 1-2 ulp,
-    in a process with x64 enabled; bit for bit in the benchmark's processes)."""
+    milk_sphere the same computation rounded differently, checked in float64, where that
+    rounding is ~1e-15 of a value: rtol 1e-12 leaves a thousandfold margin over it and fails
+    any change of the arithmetic above 1e-12. (In float32 the two programs, fused
+    differently, differed by 1-9 ulp in a few of the 144 values.)"""
     if jax.default_backend() != "cpu":
         pytest.skip("CPU compiler options")
     from render._integrator import compiler_options
 
     assert compiler_options("cpu") == {"xla_cpu_use_fusion_emitters": False}
     over = dict(spp=2, sss_samples=2, light_samples=1) if name == "milk_sphere" else dict(spp=2)
-    # float32, the renderer's default (in float64 a pixel of milk_sphere differed by one ulp)
-    scene = render.load_scene(os.path.join(SCENES, f"{name}.toml"), width=8, height=6, dtype=jnp.float32, **over)
+    dtype = jnp.float32 if name == "glass_sphere" else jnp.float64  # float32: the renderer's default
+    scene = render.load_scene(os.path.join(SCENES, f"{name}.toml"), width=8, height=6, dtype=dtype, **over)
     key = jax.random.key(5)
     ours = _image_with_fusion_emitters(scene, key, False)
     default = _image_with_fusion_emitters(scene, key, True)
@@ -171,4 +173,4 @@ def test_the_render_compiler_options_give_the_same_image(name):
     if name == "glass_sphere":
         np.testing.assert_array_equal(ours, default)
     else:
-        np.testing.assert_allclose(ours, default, rtol=1e-6, atol=0)
+        np.testing.assert_allclose(ours, default, rtol=1e-12, atol=0)
