@@ -171,3 +171,54 @@ class Clock:
 
     def __call__(self) -> float:
         return time.perf_counter() - self.t0
+
+
+# One measurement of compile_time.py and xla_options.py: a fresh process of some tree of
+# this repository (PYTHONPATH) that loads a scene at a camera scale, compiles its render
+# ahead of time (render._bench.compile_render: trace+lower, then XLA, never from a cache),
+# renders it once apart (page faults of the new program) and `repeat` times more, saves the
+# last image and prints a RESULT line. It uses only what every revision since the
+# compile-time benchmark has (`render._bench`). argv: scene scale repeat devices npy
+# [XLA option under test: the render's own COMPILER_OPTIONS that it sets itself are dropped].
+RENDER_WORKER = r"""
+import json, sys, time
+import numpy as np
+import jax
+from render import _integrator
+from render._bench import compile_render, load_variant
+path, scale, repeat, devices, out = sys.argv[1:6]
+option = sys.argv[6] if len(sys.argv) > 6 else ""
+scale, repeat, devices = float(scale), int(repeat), int(devices)
+for opts in getattr(_integrator, "COMPILER_OPTIONS", {}).values():
+    for name in [n for n in opts if "--" + n + "=" in option]:
+        del opts[name]
+scene = load_variant(path, scale=scale)
+key = jax.random.key(scene.settings.seed)
+c0, w0 = time.process_time(), time.perf_counter()
+c = compile_render(scene, key, devices=devices)
+cw, cc = time.perf_counter() - w0, time.process_time() - c0
+np.asarray(c(scene, key))
+times = []
+for _ in range(repeat):
+    t0 = time.perf_counter()
+    img = np.asarray(c(scene, key))
+    times.append(time.perf_counter() - t0)
+np.save(out, img)
+print("RESULT " + json.dumps(dict(compile_s=cw, compile_cpu_s=cc, lower_s=c.lower_s, xla_s=c.compile_s,
+                                  render_s=sorted(times)[len(times) // 2], size=f"{scene.camera.width}x{scene.camera.height}")))
+"""
+
+
+def render_worker(tree: str, scene: str, scale: float, repeat: int, devices: int, npy: str, env: dict,
+                  option: str = "") -> tuple[dict | None, str]:
+    """Run RENDER_WORKER with PYTHONPATH=tree: (its RESULT, or None if it failed; the
+    last lines of its stderr)."""
+    import subprocess
+
+    env = dict(env, PYTHONPATH=tree)
+    argv = [scene, str(scale), str(repeat), str(devices), npy] + ([option] if option else [])
+    r = subprocess.run([sys.executable, "-c", RENDER_WORKER, *argv], env=env, cwd=tree, capture_output=True, text=True)
+    line = next((ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")), None)
+    if r.returncode != 0 or line is None:
+        return None, f"exit {r.returncode}: " + r.stderr[-3000:]
+    return json.loads(line[len("RESULT "):]), ""

@@ -14,8 +14,8 @@ PYTHONPATH set to that tree: it loads the scene with its own [render] settings (
 light_samples, sss_samples, ...), the camera scaled by `--scale` in each direction
 (default 1/8: compile time does not depend on the resolution, render time does),
 compiles the render ahead of time on one device (`render._bench.compile_render`:
-trace+lower, then XLA, never from a compilation cache) and renders it `--repeat`
-times with the scene's seed. Old and new alternate, scene by scene, for `--rounds`
+trace+lower, then XLA, never from a compilation cache) and renders it once apart,
+then `--repeat` times with the scene's seed (`_common.RENDER_WORKER`). Old and new alternate, scene by scene, for `--rounds`
 rounds, so that both see the same machine load; the table gives medians over the
 rounds of: compile wall seconds, compile CPU seconds of the process (all its threads;
 steadier than wall time on a loaded machine), the median render wall time, and the
@@ -37,26 +37,6 @@ import time
 
 import _common as C  # noqa: E402  (puts the repository root on sys.path)
 
-WORKER = r"""
-import json, sys, time
-import numpy as np
-import jax
-from render._bench import compile_render, load_variant
-path, scale, repeat, out = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
-scene = load_variant(path, scale=scale)
-key = jax.random.key(scene.settings.seed)
-c0, w0 = time.process_time(), time.perf_counter()
-c = compile_render(scene, key, devices=1)
-cw, cc = time.perf_counter() - w0, time.process_time() - c0
-times = []
-for _ in range(repeat):
-    t0 = time.perf_counter()
-    img = np.asarray(c(scene, key))
-    times.append(time.perf_counter() - t0)
-np.save(out, img)
-print("RESULT " + json.dumps(dict(compile_s=cw, compile_cpu_s=cc, lower_s=c.lower_s, xla_s=c.compile_s,
-                                  render_s=sorted(times)[len(times) // 2], size=f"{scene.camera.width}x{scene.camera.height}")))
-"""
 
 
 def tree_of(spec: str | None, tmp: str, label: str) -> str:
@@ -79,13 +59,10 @@ def measure(tree: str, scene: str, scale: float, repeat: int, npy: str, flags: s
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
     if flags:
         env["XLA_FLAGS"] = flags
-    env["PYTHONPATH"] = tree
-    r = subprocess.run([sys.executable, "-c", WORKER, scene, str(scale), str(repeat), npy], env=env, cwd=tree,
-                       capture_output=True, text=True)
-    line = next((ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")), None)
-    if r.returncode != 0 or line is None:
-        raise SystemExit(f"{scene} with {tree} failed (exit {r.returncode}):\n{r.stderr[-3000:]}")
-    return json.loads(line[len("RESULT "):])
+    res, err = C.render_worker(tree, scene, scale, repeat, 1, npy, env)
+    if res is None:
+        raise SystemExit(f"{scene} with {tree} failed ({err})")
+    return res
 
 
 def main():

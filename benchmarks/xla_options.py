@@ -10,7 +10,7 @@ render's own `COMPILER_OPTIONS` (render/_integrator.py) apply on top, as in `gla
 except one that the option under test sets itself (`--xla_cpu_use_fusion_emitters=true`). It loads the scene with its own
 [render] settings, the camera scaled by `--scale` in each direction, compiles the render
 ahead of time (`render._bench.compile_render`: trace+lower, then XLA; never from a cache)
-and renders it `--repeat` times with the scene's seed. The options alternate, scene by
+and renders it once apart, then `--repeat` times with the scene's seed (`_common.RENDER_WORKER`). The options alternate, scene by
 scene, over `--rounds` rounds (the order reversed every other round), so that all see the
 same machine load. The table gives, per scene and option, the medians over the rounds of
 XLA's compile time (wall; CPU seconds of the process), the median render time, each as a
@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -52,46 +51,17 @@ DEFAULT_OPTIONS = [
     "--xla_cpu_prefer_vector_width=128",
 ]
 
-WORKER = r"""
-import json, sys, time
-import numpy as np
-import jax
-from render import _integrator
-from render._bench import compile_render, load_variant
-path, scale, repeat, devices, out, option = sys.argv[1:7]
-scale, repeat, devices = float(scale), int(repeat), int(devices)
-for opts in _integrator.COMPILER_OPTIONS.values():  # an option under test decides over the render's own
-    for name in [n for n in opts if "--" + n + "=" in option]:
-        del opts[name]
-scene = load_variant(path, scale=scale)
-key = jax.random.key(scene.settings.seed)
-c0, w0 = time.process_time(), time.perf_counter()
-c = compile_render(scene, key, devices=devices)
-cw, cc = time.perf_counter() - w0, time.process_time() - c0
-np.asarray(c(scene, key))  # the first run apart (page faults of the new program)
-times = []
-for _ in range(repeat):
-    t0 = time.perf_counter()
-    img = np.asarray(c(scene, key))
-    times.append(time.perf_counter() - t0)
-np.save(out, img)
-print("RESULT " + json.dumps(dict(compile_s=cw, compile_cpu_s=cc, lower_s=c.lower_s, xla_s=c.compile_s,
-                                  render_s=sorted(times)[len(times) // 2], size=f"{scene.camera.width}x{scene.camera.height}")))
-"""
 
 
 def measure(scene: str, option: str, scale: float, repeat: int, devices: int, npy: str) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
     flags = [f"--xla_force_host_platform_device_count={devices}"] if devices > 1 else []
     env["XLA_FLAGS"] = " ".join(flags + ([option] if option else []))
-    env["PYTHONPATH"] = C.ROOT
-    r = subprocess.run([sys.executable, "-c", WORKER, scene, str(scale), str(repeat), str(devices), npy, option], env=env,
-                       cwd=C.ROOT, capture_output=True, text=True)
-    line = next((ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")), None)
-    if r.returncode != 0 or line is None:
-        last = (r.stderr.strip().splitlines() or ["?"])[-1]
-        return {"error": f"exit {r.returncode}: {last.split('] ', 1)[-1][:160]}"}
-    return json.loads(line[len("RESULT "):])
+    res, err = C.render_worker(C.ROOT, scene, scale, repeat, devices, npy, env, option)
+    if res is None:
+        last = (err.strip().splitlines() or ["?"])[-1]
+        return {"error": f"{err.split(':', 1)[0]}: {last.split('] ', 1)[-1][:160]}"}
+    return res
 
 
 def main():
