@@ -35,8 +35,8 @@ def _dot3(a, b):
     """`dot` of 3-vectors (last axis 3), written out as two adds. The ray-shape queries
     below use it: XLA's CPU backend ends a fusion at every reduction, and with `jnp.sum`
     each dot product of an intersection split its elementwise code into separate passes
-    over the rays. Written out, the translucent scenes render 1.05-1.9x faster and
-    glass_sphere 1.3x (docs/benchmarks.md "Dot products of 3-vectors, written out").
+    over the rays. Written out, the translucent scenes render 1.05-1.9x faster, glass_sphere
+    1.0-1.3x (docs/benchmarks.md "Dot products of 3-vectors, written out").
     `normalize` and the shading code keep `dot`: written out there too, the program
     compiled 1.2-1.3x slower for no further gain."""
     p = a * b
