@@ -90,7 +90,7 @@ def main():
                 name = C.stem(s)
                 order = options if rnd % 2 == 0 else [options[0]] + options[:0:-1]
                 for o in order:
-                    npy = os.path.join(tmp, f"{abs(hash(o))}.npy")
+                    npy = os.path.join(tmp, f"{options.index(o)}.npy")
                     r = measure(s, o, a.scale, a.repeat, a.devices, npy)
                     res[(name, o)].append(r)
                     if "error" in r:
@@ -98,10 +98,12 @@ def main():
                         continue
                     print(f"round {rnd + 1} {name} {o or '(none)'}: compile {r['compile_s']:.2f} s (XLA {r['xla_s']:.2f} s, "
                           f"cpu {r['compile_cpu_s']:.2f} s), render {r['render_s']:.4f} s", file=sys.stderr, flush=True)
-                base = np.load(os.path.join(tmp, f"{abs(hash(options[0]))}.npy"))
-                for o in options[1:]:
-                    npy = os.path.join(tmp, f"{abs(hash(o))}.npy")
-                    if os.path.exists(npy) and "error" not in res[(name, o)][-1]:
+                if "error" in res[(name, options[0])][-1]:
+                    continue  # no baseline image this round: nothing to compare with
+                base = np.load(os.path.join(tmp, "0.npy"))
+                for i, o in enumerate(options[1:], 1):
+                    npy = os.path.join(tmp, f"{i}.npy")
+                    if "error" not in res[(name, o)][-1]:
                         img = np.load(npy)
                         d = float(np.max(np.abs(img.astype(np.float64) - base))) if img.shape == base.shape else float("nan")
                         diff[(name, o)] = max(diff[(name, o)], d)
