@@ -1,11 +1,16 @@
 """Compaction of finished walks (render/_random_walk.py `walk_batch`): the same random-walk
-render of milk_sphere with each method ("off", "narrow", "pool"), for a few chunk sizes.
+render with each method ("off", "narrow", "pool"), for a few chunk sizes.
 
     python benchmarks/random_walk_compaction.py [SPP] [--chunks 64,256,1024] [--repeats 3]
         [--methods off,narrow,pool] [--nee] [--pool-lanes 16,32,64]
+        [--scene milk_sphere] [--size 24x24] [--transport whitted] [--max-depth D]
 
-milk_sphere with --sss-model random_walk at 24x24 (1/8 resolution), SPP camera samples per
-pixel (default 16), float32, one key; `--nee` turns on next-event estimation in the walk
+By default milk_sphere with --sss-model random_walk at 24x24 (1/8 resolution), SPP camera
+samples per pixel (default 16), float32, one key; `--scene` takes another scene of
+examples/scenes (its translucent materials as random walks), `--size` its resolution,
+`--transport path` path-traced diffuse surfaces (`--max-depth` their bounces), e.g. the
+glass of milk of tests/test_path_random_walk.py: `--scene glass_of_milk --size 30x40
+--transport path --max-depth 40`. `--nee` turns on next-event estimation in the walk
 (`walk_nee`, the scene's sphere light); `--pool-lanes` gives "pool" rows at each of these
 widths instead of the default one. Per chunk size and method: compile time, the
 median of `--repeats` renders (the methods interleaved, so that the machine's load hits
@@ -33,6 +38,10 @@ def main():
     p.add_argument("--methods", default="off,narrow,pool")
     p.add_argument("--nee", action="store_true")
     p.add_argument("--pool-lanes", default=None, help="comma-separated pool widths (lanes)")
+    p.add_argument("--scene", default="milk_sphere")
+    p.add_argument("--size", default="24x24", help="WIDTHxHEIGHT")
+    p.add_argument("--transport", default="whitted", choices=("whitted", "path"))
+    p.add_argument("--max-depth", type=int, default=None)
     args = p.parse_args()
     if args.quick:
         args.chunks, args.repeats = "64", 1
@@ -54,16 +63,20 @@ def main():
         rw.COMPACTION = name
         rw.POOL_LANES, rw.POOL_LANES_NEE = (int(n), int(n)) if n else default_lanes
     print(machine_line())
-    print(f"milk_sphere, random walk{' with NEE' if args.nee else ''}, 24x24, {args.spp} spp; widths: "
+    W, H = (int(v) for v in args.size.split("x"))
+    print(f"{args.scene}, random walk{' with NEE' if args.nee else ''}, {args.transport} transport, {W}x{H}, "
+          f"{args.spp} spp; widths: "
           f"narrow: chunk then chunk / {rw.COMPACT_FACTOR} (at least {rw.COMPACT_MIN} lanes); pool: "
           f"{rw.POOL_LANES} lanes, {rw.POOL_LANES_NEE} where the walk does next-event estimation")
     print("| chunk | compaction | widths | compile (s) | render (s) | events/path | events/s | max abs diff |")
     print("|---|---|---|---|---|---|---|---|")
     extra = {"walk_nee": True} if args.nee else {}
+    if args.max_depth is not None:
+        extra["max_depth"] = args.max_depth
     for chunk in [int(c) for c in args.chunks.split(",")]:
-        scene = render.load_scene(os.path.join(ROOT, "examples", "scenes", "milk_sphere.toml"), dtype=jnp.float32,
-                                  sss_model="random_walk", spp=args.spp, chunk_size=chunk,
-                                  **extra).with_camera(width=24, height=24)
+        scene = render.load_scene(os.path.join(ROOT, "examples", "scenes", f"{args.scene}.toml"), dtype=jnp.float32,
+                                  sss_model="random_walk", transport=args.transport, spp=args.spp,
+                                  chunk_size=chunk, **extra).with_camera(width=W, height=H)
         fns, comp, imgs, ev = {}, {}, {}, {}
         for m in methods:
             use(m)  # compile each ahead of time, caches cleared
@@ -89,7 +102,7 @@ def main():
             widths = {"off": (chunk,), "narrow": rw.compaction_widths(chunk),
                       "pool": (rw.pool_width(scene, chunk),)}[m.partition(":")[0]]
             print(f"| {chunk} | {m} | {', '.join(map(str, widths))} | {comp[m]:.0f} | {t:.2f} | "
-                  f"{ev[m]:.1f} | {ev[m] * 24 * 24 * args.spp / t:.3g} | {diff:.1e} |", flush=True)
+                  f"{ev[m]:.1f} | {ev[m] * W * H * args.spp / t:.3g} | {diff:.1e} |", flush=True)
         use("auto")
 
 

@@ -37,7 +37,8 @@ largest channel of the throughput, at most 1; weight 1 / that) keeps the estimat
 unbiased.
 
 Random-walk media (``model = "random_walk"``): a path inside one walks through it
-(`_random_walk.walk`, as with Whitted transport) before its next step, until it leaves
+(`_random_walk.walk_batch`, as with Whitted transport: the batch's walks together,
+finished ones compacted) before its next step, until it leaves
 (then it goes on as a path-traced path: glass, lights, the environment, diffuse surfaces
 that sample their BSDF), is absorbed, or ends on a surface inside the medium (a diffuse
 one is a diffuse vertex like any other: next-event estimation and a BSDF sample from
@@ -48,7 +49,7 @@ not a diffuse vertex: the segment after a walk has pdf 0, so a sphere light or t
 environment it meets counts with MIS weight 1 (no light sample from inside the walk
 covers them); `PathState.drop` marks paths whose next light or environment hit
 (straight on from the walk, through index-matched and pass-through surfaces only)
-next-event estimation at the walk's vertices has counted already (set in `_walk`; today
+next-event estimation at the walk's vertices has counted already (set in `_walk_end`; today
 never). Light the walk gathers (its next-event estimates)
 joins the component of the path so far: "specular" before any diffuse surface (as with
 Whitted transport, where the walk's light is in "specular"), "diffuse" after one. Walk
@@ -236,14 +237,16 @@ def _stride(scene: Scene) -> int:
     return 2 * n_random_lights(scene) + 3  # light samples, the BSDF direction, roulette
 
 
-def _step(scene: Scene, table, ps: PathState, ev: Event, seed, pid, b):
+def _step(scene: Scene, table, ps: PathState, ev: Event, seed, pid, b, ev_walk=None):
+    """One bounce step of a path after its random walk (in scenes with random-walk
+    media `trace_path` walks the batch first, `_walk_batch`, and passes the event where
+    each walk ended, `ev_walk`): its interaction with the surface it meets."""
     sg = jax.lax.stop_gradient
     dt = scene.dtype
     lay = layout(scene.structure)
     S = lay.n_slots
     walk_diffuse = jnp.zeros((), bool)
     if ps.walk is not None:
-        ps, ev, ev_walk = _walk(scene, table, ps, ev, seed, pid)
         walk_diffuse = ev_walk.kind == 1
     st = ps.path
     it = interact(scene, table, st._replace(L=jnp.zeros_like(st.L)))
@@ -301,22 +304,37 @@ def _step(scene: Scene, table, ps: PathState, ev: Event, seed, pid, b):
     return PathState(nxt, pdf, prev, diffuse, Ls, Ld, drop, ps.walk), ev
 
 
-def _walk(scene: Scene, table, ps: PathState, ev: Event, seed, pid):
-    """The random walk through the medium the path is in (if any; `_random_walk.walk`,
-    as with Whitted transport), before the path's next step. The light the walk gathers
-    (its next-event estimates, lights inside the medium) joins the component of the path
-    so far with weight 1; a walked path's next segment starts at a scattering vertex, not
-    a diffuse one (pdf 0: a light or the environment it meets has MIS weight 1). Returns
-    the state, the translucent event list, and the event where the walk ended on a
-    surface inside the medium (kind 1 diffuse, 2 translucent, 0 none)."""
+def _walk_batch(scene: Scene, table, ps: PathState, ev: Event, seed, pids, compaction: str | None = None):
+    """The random walk of every path of a batch (leading axis R) through the medium it
+    is in (if any), before the paths' next step: `_random_walk.walk_batch` as with
+    Whitted transport, finished walks compacted (`_random_walk.COMPACTION` by default;
+    every path gets the iterations and random numbers of its own walk whatever the
+    method). The light a walk gathers (its next-event estimates, lights inside the
+    medium) joins the component of the path so far with weight 1; a walked path's next
+    segment starts at a scattering vertex, not a diffuse one (pdf 0: a light or the
+    environment it meets has MIS weight 1). Returns the states, the translucent event
+    lists, and the events where the walks ended on a surface inside the medium (kind 1
+    diffuse, 2 translucent, 0 none)."""
     from . import _random_walk
 
+    compaction = _random_walk.COMPACTION if compaction is None else compaction
+    st, ev0, ws = jax.vmap(lambda p: _walk_start(scene, p))(ps)
+    st_w, ev_w, ws = _random_walk.walk_batch(scene, table, _random_walk.media(scene), st, ev0, ws, seed, pids,
+                                             compaction)
+    return jax.vmap(_walk_end)(ps, ev, st_w, ev_w, ws)
+
+
+def _walk_start(scene: Scene, ps: PathState):
+    """What the walk of `_walk` starts from: the path with no light gathered, no
+    translucent event, and the exclusion flag of the walk's next-event estimation
+    (`_random_walk.exclusion`) cleared (this path's `drop` carries it between steps)."""
+    return (ps.path._replace(L=jnp.zeros_like(ps.path.L)), _empty_event(scene),
+            ps.walk._replace(nee=jnp.zeros_like(ps.walk.nee)))
+
+
+def _walk_end(ps: PathState, ev: Event, st_w: Path, ev_w: Event, ws):
+    """The path state after its walk (`_walk_batch`)."""
     st = ps.path
-    # the exclusion flag of the walk's next-event estimation (`_random_walk.exclusion`)
-    # starts cleared: this path's `drop` carries it between steps
-    st_w, ev_w, ws = _random_walk.walk(scene, table, _random_walk.media(scene), st._replace(L=jnp.zeros_like(st.L)),
-                                       _empty_event(scene), ps.walk._replace(nee=jnp.zeros_like(ps.walk.nee)),
-                                       seed, pid)
     walked = ws.iters > ps.walk.iters
     counted = ws.nee  # the walk's next-event estimation covers the light or sky it may meet next
     Lw = st_w.L
@@ -342,6 +360,12 @@ def trace_path(scene: Scene, table, paths: Path, seed, pids):
         ws = empty_stats(scene, R)
     ps = PathState(paths, jnp.zeros((R,), dt), z3, no, z3, z3, no, ws)
     one = jax.vmap(lambda p, e, q, b: _step(scene, table, p, e, seed, q, b), in_axes=(0, 0, 0, None))
+    if ws is not None:  # the walks over the batch (compacted), then the rest of the step per path
+        rest = jax.vmap(lambda p, e, q, w, b: _step(scene, table, p, e, seed, q, b, w), in_axes=(0, 0, 0, 0, None))
+
+        def one(p, e, q, b):
+            p, e, w = _walk_batch(scene, table, p, e, seed, q)
+            return rest(p, e, q, w, b)
 
     def step(carry, b):
         p, e = carry

@@ -1,9 +1,9 @@
-"""Compaction of finished walks (render/_random_walk.py `walk_batch`): it skips the
-iterations a batched while_loop spends on lanes whose walk has ended, and changes no
-path's numbers. Both methods ("pool", the default, and "narrow") are compared against
-the plain batched while_loop ("off"), the same scene and key: the walks' counters are
-equal exactly, the images and the forward-mode derivatives the fitter uses (`jax.jvp`
-through the gathers and scatters) to rounding."""
+"""Compaction of finished walks (render/_random_walk.py `walk_batch`, under Whitted and
+path transport): it skips the iterations a batched while_loop spends on lanes whose walk
+has ended, and changes no path's numbers. Both methods ("pool" and "narrow") are
+compared against the plain batched while_loop ("off"), the same scene and key: the
+walks' counters are equal exactly, the images and the forward-mode derivatives the
+fitter uses (`jax.jvp` through the gathers and scatters) to rounding."""
 
 from __future__ import annotations
 
@@ -133,3 +133,35 @@ def test_auto_pools_where_the_body_does_next_event_estimation():
     assert not rw.body_does_nee(sky) and rw.pool_width(sky, 4096) == rw.POOL_LANES
     assert rw.body_does_nee(sky.with_settings(walk_nee=True))  # the sky sampled from inside
     assert rw.pool_width(sky, 16) == 16
+
+
+@pytest.mark.slow
+def test_path_transport_compacts_its_walks_without_changing_a_number(monkeypatch):
+    """Path transport walks the batch's paths together (`_path._walk_batch`): with each
+    compaction method the image equals the plain batched loop's to rounding and the
+    walk's counters exactly, on the test scene with a diffuse floor under it (paths that
+    leave the ball come back into it from the floor). In float64: a pixel sums paths of
+    dozens of events, each a few rounded products, and in float32 the differently fused
+    programs were up to 2.4e-6 apart (about 40 ulp); in float64 the same rounding is
+    below 1e-12, while one path's numbers mixed up with another's would change a pixel
+    by its whole contribution. Slow: three compilations of path transport's walk."""
+    d = dict(SCENE, render=dict(SCENE["render"], transport="path", max_depth=12),
+             materials=dict(SCENE["materials"], floor={"type": "diffuse", "albedo": 0.7}),
+             shapes=SCENE["shapes"] + [{"type": "plane", "point": [0.0, -1.0, 0.0], "normal": [0.0, 1.0, 0.0],
+                                        "material": "floor"}])
+    d["camera"] = dict(d["camera"], eye=[0.0, 3.0, 6.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        scene = render.scene_from_dict(d, dtype=jnp.float64)
+
+    def f():
+        out = render.render(scene, jax.random.key(5), aovs=True)
+        return (sum(out[c] for c in ("specular", "diffuse", "diffusion", "single")),
+                out["walk_events"], out["walk_iterations"])
+
+    (img0, ev0, it0), *compacted = _each(f, monkeypatch)
+    assert ev0.max() > 4 and img0.max() > 0
+    for img1, ev1, it1 in compacted:
+        np.testing.assert_array_equal(ev1, ev0)
+        np.testing.assert_array_equal(it1, it0)
+        np.testing.assert_allclose(img1, img0, rtol=1e-12, atol=1e-14)
