@@ -450,6 +450,14 @@ AUTO_CHUNK_QUERIES = {"cpu": 2**11}  # ray queries per chunk the automatic chunk
 AUTO_CHUNK_QUERIES_OTHER = 2**23  # on other backends (GPU, TPU): not measured
 AUTO_CHUNK_MIN = 16  # camera rays
 AUTO_CHUNK_MAX = 65536  # camera rays: the fixed default before the automatic one
+AUTO_CHUNK_MIN_WALK = 64
+"""Camera rays at least, in scenes with random-walk media: enough for the walks'
+compaction to narrow the batch (`_random_walk.compaction_widths`: 64 then 8 lanes). A
+walk's iterations are not in `ray_queries_per_ray`, and the rule's 16 rays leave the
+batch too narrow to compact; the glass of milk with path transport and the random walk
+renders 1.9x faster at 64 rays than at 16, and slower again at 128
+(benchmarks/random_walk_compaction.py; docs/benchmarks.md "Compaction of finished
+walks")."""
 
 
 def ray_queries_per_event(scene: Scene) -> int:
@@ -486,12 +494,15 @@ def auto_chunk_size(scene: Scene, backend: str | None = None) -> int:
     """The chunk size (camera rays per chunk) used where the scene's chunk_size is "auto":
     the budget of ray queries per chunk (AUTO_CHUNK_QUERIES for `backend`, default
     `jax.default_backend()`) divided by `ray_queries_per_ray`, rounded down to a power of
-    two and clamped to [AUTO_CHUNK_MIN, AUTO_CHUNK_MAX]. On the CPU: glass_sphere 128,
-    glass_of_water 64, every milk scene 16; elsewhere: glass_sphere 65536, milk 8192."""
+    two and clamped to [AUTO_CHUNK_MIN, AUTO_CHUNK_MAX], and at least AUTO_CHUNK_MIN_WALK
+    in scenes with random-walk media. On the CPU: glass_sphere 128, glass_of_water 64,
+    every milk scene 16 (64 with the random walk); elsewhere: glass_sphere 65536, milk
+    8192."""
     backend = jax.default_backend() if backend is None else backend
     budget = AUTO_CHUNK_QUERIES.get(backend, AUTO_CHUNK_QUERIES_OTHER)
     rays = max(1, budget // max(1, ray_queries_per_ray(scene)))
-    return int(min(AUTO_CHUNK_MAX, max(AUTO_CHUNK_MIN, 2 ** (rays.bit_length() - 1))))
+    least = AUTO_CHUNK_MIN_WALK if scene.structure.has_model("random_walk") else AUTO_CHUNK_MIN
+    return int(min(AUTO_CHUNK_MAX, max(least, 2 ** (rays.bit_length() - 1))))
 
 
 def chunk_size(scene: Scene) -> int:

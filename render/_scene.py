@@ -77,7 +77,7 @@ class RenderSettings:
     branching: Literal["random", "tree"] = "random"
     # camera rays per chunk; None ("auto" in a scene file): picked from the scene's ray
     # queries per camera ray by render._integrator.auto_chunk_size (on the CPU: 128 for
-    # glass_sphere, 16 for the milk scenes)
+    # glass_sphere, 16 for the milk scenes, at least 64 with random-walk media)
     chunk_size: int | None = None
     # "whitted": a diffuse surface ends the path with next-event estimation; "path": it
     # also samples its BSDF and the path goes on (render._path)

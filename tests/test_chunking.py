@@ -12,7 +12,7 @@ import pytest
 
 import render
 from render import _bench
-from render._integrator import (AUTO_CHUNK_MAX, AUTO_CHUNK_MIN, AUTO_CHUNK_QUERIES, AUTO_CHUNK_QUERIES_OTHER,
+from render._integrator import (AUTO_CHUNK_MAX, AUTO_CHUNK_MIN, AUTO_CHUNK_MIN_WALK, AUTO_CHUNK_QUERIES, AUTO_CHUNK_QUERIES_OTHER,
                                 auto_chunk_size, chunk_layout, chunk_size, ray_queries_per_ray)
 
 HERE = os.path.dirname(__file__)
@@ -94,6 +94,23 @@ def test_auto_follows_the_per_ray_work():
     shallow = render.load_scene(GLASS, max_depth=0)
     assert auto_chunk_size(shallow, "cpu") > auto_chunk_size(render.load_scene(GLASS), "cpu")
     assert auto_chunk_size(shallow, "gpu") == AUTO_CHUNK_MAX
+
+
+def test_auto_leaves_the_random_walk_room_to_compact():
+    """The rule's 16 rays for the glass of milk would leave its walks one batch too narrow
+    to compact (`_random_walk.compaction_widths`); with the random walk the automatic
+    chunk is at least AUTO_CHUNK_MIN_WALK, which compaction narrows."""
+    import render._random_walk as rw
+
+    gom = os.path.join(SCENES, "glass_of_milk.toml")
+    dipole = render.load_scene(gom, transport="path")
+    walk = render.load_scene(gom, transport="path", sss_model="random_walk")
+    assert auto_chunk_size(dipole, "cpu") == AUTO_CHUNK_MIN
+    assert ray_queries_per_ray(walk) * AUTO_CHUNK_MIN_WALK > AUTO_CHUNK_QUERIES["cpu"]  # the floor, not the budget
+    assert auto_chunk_size(walk, "cpu") == AUTO_CHUNK_MIN_WALK
+    assert len(rw.compaction_widths(AUTO_CHUNK_MIN_WALK)) == 2 and len(rw.compaction_widths(AUTO_CHUNK_MIN)) == 1
+    milk = render.load_scene(MILK, sss_model="random_walk")  # above the floor: the rule's own
+    assert auto_chunk_size(milk, "cpu") > AUTO_CHUNK_MIN_WALK
 
 
 # -- explicit values win -----------------------------------------------------------------

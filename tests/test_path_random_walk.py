@@ -294,8 +294,9 @@ def test_glass_of_milk_matches_mitsuba_volumetric_reference():
     table and milk lighting each other): -3.3 % of the image at 10, -0.4 % at 24 against
     40, measured with the same keys (benchmarks/glass_of_milk.py --max-depth; docs/
     benchmarks.md). GLASSMILK_GOM_SPP (64) samples per pixel per key: the mean's standard
-    error about 0.8 % (docs/benchmarks.md). At 128: 6.7 CPU-minutes (14 min wall on 2
-    loaded cores), mean +0.31 +- 0.62 %, RMSE 26.8 % against a combined noise of 27.4 %."""
+    error about 0.8 % (docs/benchmarks.md); 84 s here with the walks compacted. At 128
+    (before the compaction: 6.7 CPU-minutes, 14 min wall on 2 loaded cores), mean +0.31
+    +- 0.62 %, RMSE 26.8 % against a combined noise of 27.4 %."""
     from render._image_io import read_image
 
     ref = np.asarray(read_image(os.path.join(HERE, "data", "glass_of_milk_volpath_half_x4.exr")), np.float64)
