@@ -325,7 +325,7 @@ def _walk_batch(scene: Scene, table, ps: PathState, ev: Event, seed, pids, compa
 
 
 def _walk_start(scene: Scene, ps: PathState):
-    """What the walk of `_walk` starts from: the path with no light gathered, no
+    """What a path's walk in `_walk_batch` starts from: the path with no light gathered, no
     translucent event, and the exclusion flag of the walk's next-event estimation
     (`_random_walk.exclusion`) cleared (this path's `drop` carries it between steps)."""
     return (ps.path._replace(L=jnp.zeros_like(ps.path.L)), _empty_event(scene),
@@ -359,8 +359,9 @@ def trace_path(scene: Scene, table, paths: Path, seed, pids):
 
         ws = empty_stats(scene, R)
     ps = PathState(paths, jnp.zeros((R,), dt), z3, no, z3, z3, no, ws)
-    one = jax.vmap(lambda p, e, q, b: _step(scene, table, p, e, seed, q, b), in_axes=(0, 0, 0, None))
-    if ws is not None:  # the walks over the batch (compacted), then the rest of the step per path
+    if ws is None:
+        one = jax.vmap(lambda p, e, q, b: _step(scene, table, p, e, seed, q, b), in_axes=(0, 0, 0, None))
+    else:  # the walks over the batch (compacted), then the rest of the step per path
         rest = jax.vmap(lambda p, e, q, w, b: _step(scene, table, p, e, seed, q, b, w), in_axes=(0, 0, 0, 0, None))
 
         def one(p, e, q, b):
