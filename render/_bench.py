@@ -120,7 +120,7 @@ def ray_queries_per_sample(scene) -> int:
 
 
 def walk_queries_per_iteration(scene) -> int:
-    """Ray queries of one random-walk iteration (`_random_walk.walk`): its `nearest_hit`,
+    """Ray queries of one random-walk iteration (`_random_walk.walk_batch`): its `nearest_hit`,
     plus, where the walk's next-event estimation can connect (a random-walk sphere or
     plane), one shadow ray per point and directional light (`_random_walk._nee`)."""
     from ._geometry import layout

@@ -304,7 +304,7 @@ def _step(scene: Scene, table, ps: PathState, ev: Event, seed, pid, b, ev_walk=N
     return PathState(nxt, pdf, prev, diffuse, Ls, Ld, drop, ps.walk), ev
 
 
-def _walk_batch(scene: Scene, table, ps: PathState, ev: Event, seed, pids, compaction: str | None = None):
+def _walk_batch(scene: Scene, table, ps: PathState, ev: Event, seed, pids):
     """The random walk of every path of a batch (leading axis R) through the medium it
     is in (if any), before the paths' next step: `_random_walk.walk_batch` as with
     Whitted transport, finished walks compacted (`_random_walk.COMPACTION` by default;
@@ -317,10 +317,9 @@ def _walk_batch(scene: Scene, table, ps: PathState, ev: Event, seed, pids, compa
     diffuse, 2 translucent, 0 none)."""
     from . import _random_walk
 
-    compaction = _random_walk.COMPACTION if compaction is None else compaction
     st, ev0, ws = jax.vmap(lambda p: _walk_start(scene, p))(ps)
     st_w, ev_w, ws = _random_walk.walk_batch(scene, table, _random_walk.media(scene), st, ev0, ws, seed, pids,
-                                             compaction)
+                                             _random_walk.COMPACTION)
     return jax.vmap(_walk_end)(ps, ev, st_w, ev_w, ws)
 
 

@@ -4,8 +4,9 @@ boundary of its ior, solved by volumetric path tracing (exact radiative transfer
 
 A camera path meets the material's surface as it meets a dielectric (`interact`: Fresnel
 reflection or refraction, total internal reflection, nested media and priorities). Once
-it is inside a random-walk medium (the highest-priority solid around it is one), `walk`
-runs before the path's next bounce step and follows it until it leaves:
+it is inside a random-walk medium (the highest-priority solid around it is one), its walk
+(`walk_batch`, over a batch of paths) runs before the path's next bounce step and follows
+it until it leaves:
 
 * one channel is chosen uniformly per walk; every free-flight distance
   (`dipole.sample_free_flight`) and every Henyey-Greenstein direction
@@ -389,7 +390,7 @@ def exclusion(scene: Scene, table, before: Path, after: Path, ws: WalkStats):
     `_nee` at a scattering vertex x already estimates every path that leaves x, flies
     straight to the medium's boundary (the first surface it meets), refracts out and
     then meets a sphere light or escapes to the environment with nothing in between but
-    index-matched or pass-through dielectric surfaces. So that such paths count once, `walk` sets ``ws.nee`` at every
+    index-matched or pass-through dielectric surfaces. So that such paths count once, the walk sets ``ws.nee`` at every
     scattering vertex where `_nee` was armed and keeps it only through the refraction out
     of the medium's own boundary (cleared by an internal reflection or any other surface,
     and by a refraction into another random-walk medium). After the walk, a caller's
@@ -435,7 +436,7 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
     """The walk of one path as (start, active, body, finish): ``c = start(st, ev, ws, pid)``
     is the loop's carry, `body` one iteration (a scattering event or a surface event),
     `active(c)` whether the path still walks, ``finish(c)`` the (path, event, stats) it
-    returns. `walk` runs them per path, `walk_batch` over a batch with compaction."""
+    returns. `walk_batch` runs them over a batch of paths, with compaction."""
     sg = jax.lax.stop_gradient
     cap = scene.settings.walk_events
     K = n_area_samples(scene)
@@ -532,17 +533,8 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
     return start, active, body, finish
 
 
-def walk(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, seed, pid):
-    """Follow one path through the random-walk medium it is in (if any) until it leaves
-    it, ends on a surface inside it, is absorbed (Russian roulette) or reaches the event
-    cap. Returns (path, event, stats); a path not in a random-walk medium is returned as
-    it is."""
-    start, active, body, finish = _walk_fns(scene, table, med, seed)
-    return finish(jax.lax.while_loop(active, body, start(st, ev, ws, pid)))
-
-
 COMPACTION = "auto"
-"""How Whitted transport's batched walks skip the iterations of finished ones
+"""How the batched walks (Whitted and path transport) skip the iterations of finished ones
 (`walk_batch`; read when a render is traced: benchmarks/random_walk_compaction.py
 measures them): "pool" (one loop at a narrow width, fed with the running walks),
 "narrow" (the full width while many run, then a batch `COMPACT_FACTOR` times narrower:
@@ -589,9 +581,12 @@ def pool_width(scene: Scene, n: int) -> int:
 
 def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, seed, pids,
                compaction: str = "auto"):
-    """`walk` over a batch of paths (leading axis R), with compaction of finished walks.
+    """Follow every path of a batch (leading axis R) through the random-walk medium it is
+    in (if any) until it leaves it, ends on a surface inside it, is absorbed (Russian
+    roulette) or reaches the event cap, with compaction of finished walks. Returns
+    (paths, events, stats); a path not in a random-walk medium is returned as it is.
 
-    The per-path `walk` under `vmap` is a batched `lax.while_loop` (``compaction="off"``):
+    One path's walk (`_walk_fns`) under `vmap` is a batched `lax.while_loop` (``compaction="off"``):
     every lane runs as many iterations as the batch's longest walk (hundreds of events
     on milk_sphere, where the mean is about 20), computing and discarding the finished
     lanes' iterations. With ``"pool"`` one while_loop iterates a narrow batch
@@ -600,7 +595,7 @@ def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkSta
     lanes are busy until fewer walks run than the narrow batch holds. With ``"narrow"``
     the loop runs at the full width while more walks run than fit in the narrower
     batch, then on those gathered into it (two copies of the walk's body to compile).
-    Every path gets exactly the iterations, and so the random numbers, of `walk` (they
+    Every path gets exactly the iterations, and so the random numbers, of its own walk (they
     are indexed by path and iteration): only the discarded work of finished lanes is
     skipped; values agree to rounding (the programs are fused differently). Forward-mode
     derivatives pass (the gathers' indices depend on the primal paths only). ``"auto"``
@@ -668,22 +663,13 @@ def _pool_loop(c, vactive, masked, width: int):
     return jax.lax.while_loop(lambda c: jnp.any(vactive(c)), body, c)
 
 
-def step(scene: Scene, table, st: Path, ev: Event, ws: WalkStats, seed, pid, b, random_step):
-    """One bounce step of a camera path in a scene with random-walk media: the walk
-    through the medium the path is in (if any), then `random_step` (whose emission a
-    path that left a scattering vertex with next-event estimation does not add:
-    `exclusion`)."""
-    st, ev, ws = walk(scene, table, media(scene), st, ev, ws, seed, pid)
-    nxt, ev = random_step(scene, table, st, ev, seed, pid, b)
-    if area_nee(scene):
-        nxt, ws = exclusion(scene, table, st, nxt, ws)
-    return nxt, ev, ws
-
-
 def step_batch(scene: Scene, table, st: Path, ev: Event, ws: WalkStats, seed, pids, b, random_step,
                compaction: str | None = None):
-    """`step` over a batch of paths (leading axis R): the walks with compaction
-    (`walk_batch`, `COMPACTION` by default), then `random_step` and the exclusion per path."""
+    """One bounce step of a batch of camera paths (leading axis R) in a scene with
+    random-walk media: the walks through the media the paths are in (`walk_batch`,
+    compacted, `COMPACTION` by default), then per path `random_step` (whose emission a
+    path that left a scattering vertex with next-event estimation does not add:
+    `exclusion`)."""
     compaction = COMPACTION if compaction is None else compaction
     st, ev, ws = walk_batch(scene, table, media(scene), st, ev, ws, seed, pids, compaction)
 

@@ -355,8 +355,7 @@ def test_dipole_and_glass_scenes_compile_none_of_the_walk(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("the random walk was traced")
 
-    monkeypatch.setattr(rw, "step", boom)
-    monkeypatch.setattr(rw, "walk", boom)
+    monkeypatch.setattr(rw, "step_batch", boom)
     monkeypatch.setattr(rw, "walk_batch", boom)
     glass = _scene({"type": "dielectric", "ior": 1.5}, SPHERE, spp=1, size=2)
     milk = _scene({"type": "translucent", "preset": "wholemilk"}, SPHERE, spp=1, size=2, sss_samples=1, light_samples=1)
