@@ -87,6 +87,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _staging
 from ._geometry import dot, normalize, safe_div, safe_sqrt
 from ._sampling import onb
 
@@ -173,7 +174,7 @@ def _newton_bracketed(g, lo, hi, x0, n_iter=N_NEWTON):
         return jnp.where(done, x, xn), lo, hi, best, gbest
 
     init = (x0, lo + 0 * x0, hi + 0 * x0, x0, jnp.full_like(x0, jnp.inf))
-    *_, best, _ = jax.lax.fori_loop(0, n_iter, body, init)
+    *_, best, _ = _staging.fori_loop(0, n_iter, body, init)
     return best
 
 
@@ -537,7 +538,7 @@ def _cylinder_side(x, target, base, axis, radius, height, eta, distant):
         cap = 0.5 * radius
         return q + dq * jnp.where(size > cap, cap / jnp.where(size > cap, size, 1), 1.0)
 
-    ends = jax.vmap(lambda q: jax.lax.fori_loop(0, N_NEWTON, body, q))(starts)
+    ends = jax.vmap(lambda q: _staging.fori_loop(0, N_NEWTON, body, q))(starts)
 
     def quality(q):
         """(converged on the side where the light sees it, optical path)."""

@@ -40,7 +40,7 @@ import numpy as np
 
 import dipole
 
-from . import _media
+from . import _media, _staging
 from ._camera import camera_ray
 from ._geometry import dot, inside_media, layout, lookup, nearest_hit, normalize, plane_uv, slot_normal
 from ._lights import n_random_lights, sample_lights, visible
@@ -237,7 +237,7 @@ def trace_random(scene: Scene, table: _media.MediaTable, paths: Path, seed, pids
     def step(carry, b):
         return jax.lax.cond(jnp.any(carry[0].alive), lambda c: one(*c, pids, b), lambda c: c, carry), None
 
-    carry, _ = jax.lax.scan(step, carry, jnp.arange(n_steps(scene)))
+    carry, _ = _staging.scan(step, carry, jnp.arange(n_steps(scene)))
     return carry[0].L, carry[1], (carry[2] if len(carry) > 2 else None)
 
 
@@ -410,9 +410,10 @@ def pixel_jitter(scene: Scene, seed, pix, s):
     return u0, u1
 
 
+@_staging.inlined
 def _render_pixels(scene: Scene, seed, pixels, aovs: bool):
     """Mean radiance (or every AOV) of each pixel index in `pixels` (P,), over spp samples.
-    The P * spp camera rays are traced as one batch."""
+    The P * spp camera rays are traced as one batch, without nested jits (`_staging`)."""
     cam = scene.camera
     spp = scene.settings.spp
     P = pixels.shape[0]

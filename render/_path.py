@@ -77,7 +77,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import _media
+from . import _media, _staging
 from ._geometry import dot, layout, lookup, safe_div
 from ._integrator import (DIM_STEP, Event, Path, _empty_event, _pick, diffuse_albedo, interact, n_steps,
                           shade_bssrdf_events)
@@ -371,7 +371,7 @@ def trace_path(scene: Scene, table, paths: Path, seed, pids):
         p, e = carry
         return jax.lax.cond(jnp.any(p.path.alive), lambda c: one(*c, pids, b), lambda c: c, (p, e)), None
 
-    (ps, ev), _ = jax.lax.scan(step, (ps, evs), jnp.arange(n_steps(scene)))
+    (ps, ev), _ = _staging.scan(step, (ps, evs), jnp.arange(n_steps(scene)))
     return ps, ev
 
 

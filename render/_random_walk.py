@@ -67,7 +67,7 @@ import numpy as np
 
 import dipole
 
-from . import _media
+from . import _media, _staging
 from ._geometry import dot, layout, lookup, nearest_hit, safe_sqrt, slot_normal
 from ._integrator import Event, Path, _pick, interact
 from ._sampling import onb, uniform, uniform_cone
@@ -626,7 +626,7 @@ def _narrowing_loop(c, vactive, masked, widths):
     """Iterate `masked` on the carry batch c (leading axis widths[0]) while more lanes are
     active than the next width holds; then on those lanes gathered into the next width."""
     n_next = widths[1] if len(widths) > 1 else 0
-    c = jax.lax.while_loop(lambda c: jnp.sum(vactive(c)) > n_next, masked, c)
+    c = _staging.while_loop(lambda c: jnp.sum(vactive(c)) > n_next, masked, c)
     if len(widths) == 1:
         return c
     on = vactive(c)
@@ -653,14 +653,14 @@ def _pool_loop(c, vactive, masked, width: int):
     scatters them back, until none runs. One copy of the body in the program."""
     n = jax.tree_util.tree_leaves(c)[0].shape[0]
     if width >= n:
-        return jax.lax.while_loop(lambda c: jnp.any(vactive(c)), masked, c)
+        return _staging.while_loop(lambda c: jnp.any(vactive(c)), masked, c)
 
     def body(c):
         idx = _first_lanes(vactive(c), width)
         sub = masked(jax.tree_util.tree_map(lambda a: a[idx], c))
         return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b, unique_indices=True), c, sub)
 
-    return jax.lax.while_loop(lambda c: jnp.any(vactive(c)), body, c)
+    return _staging.while_loop(lambda c: jnp.any(vactive(c)), body, c)
 
 
 def step_batch(scene: Scene, table, st: Path, ev: Event, ws: WalkStats, seed, pids, b, random_step,

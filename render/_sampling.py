@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _staging
+
 _U32 = jnp.uint32
 
 
@@ -111,7 +113,7 @@ def _permute(i, n, p):
         out = jnp.where(done, out, j)
         return (j, out), None
 
-    (_, out), _ = jax.lax.scan(round_, (i, jnp.full_like(i, 0xFFFFFFFF)), None, length=16)
+    (_, out), _ = _staging.scan(round_, (i, jnp.full_like(i, 0xFFFFFFFF)), None, length=16)
     out = jnp.where(out < n, out, i % n)
     return (out + p) % n
 

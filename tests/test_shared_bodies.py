@@ -153,24 +153,21 @@ def _image_with_fusion_emitters(scene, key, on: bool):
 def test_the_render_compiler_options_give_the_same_image(name):
     """The CPU render program's compiler options (`_integrator.COMPILER_OPTIONS`: XLA's
     elemental fusion emitters, which compile faster) against XLA's default
-    MLIR fusion emitters, same key: glass_sphere the same float32 image bit for bit;
-    milk_sphere the same computation rounded differently, checked in float64, where that
-    rounding is ~1e-15 of a value: rtol 1e-12 leaves a thousandfold margin over it and fails
-    any change of the arithmetic above 1e-12. (In float32 the two programs, fused
-    differently, differed by 1-9 ulp in a few of the 144 values.)"""
+    MLIR fusion emitters, same key: the same computation rounded differently, checked in
+    float64, where that rounding is ~1e-15 of a value: rtol 1e-12 leaves a thousandfold
+    margin over it and fails any change of the arithmetic above 1e-12. (In float32 the two
+    programs, fused differently, differed by 1-9 ulp in a few of the 144 values of
+    milk_sphere, and by up to 3e-7 relative in 23 of glass_sphere's since the render is
+    traced without nested jits, `render._staging`; bit for bit before.)"""
     if jax.default_backend() != "cpu":
         pytest.skip("CPU compiler options")
     from render._integrator import compiler_options
 
     assert compiler_options("cpu") == {"xla_cpu_use_fusion_emitters": False}
     over = dict(spp=2, sss_samples=2, light_samples=1) if name == "milk_sphere" else dict(spp=2)
-    dtype = jnp.float32 if name == "glass_sphere" else jnp.float64  # float32: the renderer's default
-    scene = render.load_scene(os.path.join(SCENES, f"{name}.toml"), width=8, height=6, dtype=dtype, **over)
+    scene = render.load_scene(os.path.join(SCENES, f"{name}.toml"), width=8, height=6, dtype=jnp.float64, **over)
     key = jax.random.key(5)
     ours = _image_with_fusion_emitters(scene, key, False)
     default = _image_with_fusion_emitters(scene, key, True)
-    assert np.all(np.isfinite(ours)) and ours.max() > 0
-    if name == "glass_sphere":
-        np.testing.assert_array_equal(ours, default)
-    else:
-        np.testing.assert_allclose(ours, default, rtol=1e-12, atol=0)
+    assert np.all(np.isfinite(ours)) and ours.max() > 0 and ours.dtype == np.float64
+    np.testing.assert_allclose(ours, default, rtol=1e-12, atol=0)
