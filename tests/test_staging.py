@@ -55,7 +55,6 @@ def test_loops_stay_loops_and_nested_jits_are_gone(monkeypatch, enabled):
 
 CASES = {
     "glass": ("glass_sphere", {}),
-    "dipole in glass": ("milk_in_glass_sphere", {}),
     # the walk's while loops and, with next-event estimation, the refracted connections'
     # fori loops; path transport's own bounce loop
     "random walk, nee, path": ("milk_in_glass_sphere", dict(sss_model="random_walk", walk_nee=True,
@@ -63,12 +62,12 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", ["glass", pytest.param("dipole in glass", marks=pytest.mark.slow),
-                                  pytest.param("random walk, nee, path", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("case", ["glass", pytest.param("random walk, nee, path", marks=pytest.mark.slow)])
 def test_the_render_is_the_same_bit_for_bit(monkeypatch, case):
-    """A glass scene (the bounce loop, the pixel sampler's loop), a translucent one in glass
-    (the dipole, shadow rays through dielectrics) and one with random-walk media (every
-    loop kind) render the same image either way."""
+    """A glass scene (the bounce loop, the pixel sampler's loop) and random-walk media in
+    glass with path transport (every loop kind, shadow rays through dielectrics) render
+    the same image either way (benchmarks/compile_time.py compares the dipole scenes: the
+    same images bit for bit, docs/benchmarks.md "Compile time")."""
     name, kw = CASES[case]
     scene = render.load_scene(os.path.join(SCENES, f"{name}.toml"), width=8, height=8, spp=1, **kw)
     key = jax.random.key(5)
