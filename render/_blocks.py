@@ -58,7 +58,7 @@ def _block(scene: Scene, key, start, aovs: bool, n_devices: int, ppc: int, nb: i
     seed = seed_from_key(key)
 
     def run(scene, seed, pixels):
-        return jax.lax.map(lambda pix: _render_pixels(scene, seed, pix, aovs), pixels)
+        return jax.lax.map(lambda pix: _render_pixels(scene, seed, pix, aovs), pixels)  # the chunk loop: above _staging.inlined
 
     pixels = (start + jnp.arange(n_devices * nb * ppc, dtype=jnp.uint32)).reshape(n_devices * nb, ppc)
     if n_devices > 1:

@@ -594,7 +594,7 @@ def _render_program(scene: Scene, key, progress: bool, aovs: bool, n_devices: in
                 jax.lax.cond(tick, lambda: jax.debug.callback(_progress, i, nchunks, ordered=False), lambda: None)
             return out
 
-        return jax.lax.map(chunk, (jnp.arange(nchunks), pixels))
+        return jax.lax.map(chunk, (jnp.arange(nchunks), pixels))  # the chunk loop: above _staging.inlined
 
     pixels = jnp.arange(n_devices * nchunks * ppc, dtype=jnp.uint32).reshape(n_devices * nchunks, ppc)
     if n_devices > 1:

@@ -79,3 +79,25 @@ def test_the_render_is_the_same_bit_for_bit(monkeypatch, case):
     jax.clear_caches()
     assert np.all(np.isfinite(images[True])) and np.any(images[True] > 0)
     np.testing.assert_array_equal(images[True], images[False])
+
+
+def test_every_loop_of_the_renderer_is_staged():
+    """A `jax.lax` loop called directly beneath `_staging.inlined` would be unrolled
+    (`jax.disable_jit` runs it in Python): the renderer and the physics stage every loop
+    through `render/_staging.py` (the chunk loops, which call the inlined function, say
+    so on their line)."""
+    import glob
+    import re
+
+    root = os.path.join(HERE, "..")
+    loop = re.compile(r"\blax\.(scan|fori_loop|while_loop|map)\(")
+    found = []
+    for path in sorted(glob.glob(os.path.join(root, "render", "*.py")) + glob.glob(os.path.join(root, "dipole", "*.py"))):
+        if os.path.basename(path) == "_staging.py":
+            continue
+        with open(path, encoding="utf-8") as f:
+            for i, line in enumerate(f, 1):
+                code = line.split("#")[0]
+                if loop.search(code) and "above _staging.inlined" not in line:  # the chunk loops
+                    found.append(f"{os.path.basename(path)}:{i}: {line.strip()}")
+    assert not found, found
