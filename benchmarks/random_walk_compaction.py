@@ -1,5 +1,5 @@
 """Compaction of finished walks (render/_random_walk.py `walk_batch`): the same random-walk
-render with each method ("off", "narrow", "pool"), for a few chunk sizes.
+render with each method ("off", "narrow", "pool", "tiles"), for a few chunk sizes.
 
     python benchmarks/random_walk_compaction.py [SPP] [--chunks 64,256,1024] [--repeats 3]
         [--methods off,narrow,pool] [--nee] [--pool-lanes 16,32,64]
@@ -12,7 +12,8 @@ examples/scenes (its translucent materials as random walks), `--size` its resolu
 glass of milk of tests/test_path_random_walk.py: `--scene glass_of_milk --size 30x40
 --transport path --max-depth 40`. `--nee` turns on next-event estimation in the walk
 (`walk_nee`, the scene's sphere light); `--pool-lanes` gives "pool" rows at each of these
-widths instead of the default one. Per chunk size and method: compile time, the
+widths instead of the default one, and a method "tiles:N" (or "pool:N") that method at N
+lanes. Per chunk size and method: compile time, the
 median of `--repeats` renders (the methods interleaved, so that the machine's load hits
 them alike), scattering events per second, and the largest difference from the first
 method's image (compaction changes no path's numbers: rounding expected).
@@ -57,11 +58,13 @@ def main():
         methods = [x for m in methods for x in ([f"pool:{n}" for n in lanes] if m == "pool" else [m])]
 
     default_lanes = (rw.POOL_LANES, rw.POOL_LANES_NEE)
+    default_tiles = (rw.TILE_LANES, rw.TILE_LANES_NEE)
 
     def use(m):  # the method (and the pool's width) for the next trace
         name, _, n = m.partition(":")
         rw.COMPACTION = name
-        rw.POOL_LANES, rw.POOL_LANES_NEE = (int(n), int(n)) if n else default_lanes
+        rw.POOL_LANES, rw.POOL_LANES_NEE = (int(n), int(n)) if n and name == "pool" else default_lanes
+        rw.TILE_LANES, rw.TILE_LANES_NEE = (int(n), int(n)) if n and name == "tiles" else default_tiles
     print(machine_line())
     W, H = (int(v) for v in args.size.split("x"))
     print(f"{args.scene}, random walk{' with NEE' if args.nee else ''}, {args.transport} transport, {W}x{H}, "
@@ -100,7 +103,8 @@ def main():
             diff = float(np.max(np.abs(imgs[m] - imgs[methods[0]])))
             use(m)
             widths = {"off": (chunk,), "narrow": rw.compaction_widths(chunk),
-                      "pool": (rw.pool_width(scene, chunk),)}[m.partition(":")[0]]
+                      "pool": (rw.pool_width(scene, chunk),),
+                      "tiles": (rw.tile_width(scene, chunk),)}[m.partition(":")[0]]
             print(f"| {chunk} | {m} | {', '.join(map(str, widths))} | {comp[m]:.0f} | {t:.2f} | "
                   f"{ev[m]:.1f} | {ev[m] * W * H * args.spp / t:.3g} | {diff:.1e} |", flush=True)
         use("auto")

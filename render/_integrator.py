@@ -452,12 +452,22 @@ AUTO_CHUNK_QUERIES_OTHER = 2**23  # on other backends (GPU, TPU): not measured
 AUTO_CHUNK_MIN = 16  # camera rays
 AUTO_CHUNK_MAX = 65536  # camera rays: the fixed default before the automatic one
 AUTO_CHUNK_MIN_WALK = 64
-"""Camera rays at least, in scenes with random-walk media: enough for the walks'
-compaction to narrow the batch (`_random_walk.compaction_widths`: 64 then 8 lanes). A
-walk's iterations are not in `ray_queries_per_ray`, and the rule's 16 rays leave the
-batch too narrow to compact; the glass of milk with path transport and the random walk
-renders 1.9x faster at 64 rays than at 16, and slower again at 128
+"""Camera rays at least, in scenes with random-walk media under path transport: enough
+for the walks' compaction to narrow the batch (`_random_walk.compaction_widths`: 64 then
+8 lanes). A walk's iterations are not in `ray_queries_per_ray`, and the rule's 16 rays
+leave the batch too narrow to compact; the glass of milk with path transport and the
+random walk renders 1.9x faster at 64 rays than at 16, and slower again at 128
 (benchmarks/random_walk_compaction.py; docs/benchmarks.md "Compaction of finished
+walks")."""
+AUTO_CHUNK_MIN_WALK_WHITTED = 4096
+"""Camera rays at least, in scenes with random-walk media under Whitted transport and no
+dipole or photon-beam material (whose shading wants small chunks). There the walks are
+compacted in tiles of a few lanes, or by a pool of them where the walk estimates lights
+(`_random_walk.auto_compaction`), and the longest walk of a chunk (hundreds of
+iterations on milk_sphere, whose mean is about 20) costs a tile's iterations once per
+chunk, so fewer, larger chunks pay it less often: milk_sphere and marble_scales render
+2-3x faster at 4096 rays than with the narrowing batch at the rule's 128, and
+next-event estimation in the walk 3x (docs/benchmarks.md "Compaction of finished
 walks")."""
 
 
@@ -495,14 +505,18 @@ def auto_chunk_size(scene: Scene, backend: str | None = None) -> int:
     """The chunk size (camera rays per chunk) used where the scene's chunk_size is "auto":
     the budget of ray queries per chunk (AUTO_CHUNK_QUERIES for `backend`, default
     `jax.default_backend()`) divided by `ray_queries_per_ray`, rounded down to a power of
-    two and clamped to [AUTO_CHUNK_MIN, AUTO_CHUNK_MAX], and at least AUTO_CHUNK_MIN_WALK
-    in scenes with random-walk media. On the CPU: glass_sphere 128, glass_of_water 64,
-    every milk scene 16 (64 with the random walk); elsewhere: glass_sphere 65536, milk
-    8192."""
+    two and clamped to [AUTO_CHUNK_MIN, AUTO_CHUNK_MAX], and in scenes with random-walk
+    media at least AUTO_CHUNK_MIN_WALK_WHITTED (Whitted transport, no dipole or
+    photon-beam material) or AUTO_CHUNK_MIN_WALK (otherwise). On the CPU: glass_sphere
+    128, glass_of_water 64, every milk scene 16 (4096 with the random walk, 64 with it
+    under path transport); elsewhere: glass_sphere 65536, milk 8192."""
     backend = jax.default_backend() if backend is None else backend
     budget = AUTO_CHUNK_QUERIES.get(backend, AUTO_CHUNK_QUERIES_OTHER)
     rays = max(1, budget // max(1, ray_queries_per_ray(scene)))
-    least = AUTO_CHUNK_MIN_WALK if scene.structure.has_model("random_walk") else AUTO_CHUNK_MIN
+    least = AUTO_CHUNK_MIN
+    if scene.structure.has_model("random_walk"):
+        whitted = scene.settings.transport != "path" and not scene.structure.has_bssrdf()
+        least = AUTO_CHUNK_MIN_WALK_WHITTED if whitted else AUTO_CHUNK_MIN_WALK
     return int(min(AUTO_CHUNK_MAX, max(least, 2 ** (rays.bit_length() - 1))))
 
 
@@ -515,11 +529,15 @@ def chunk_size(scene: Scene) -> int:
 
 def chunk_layout(scene: Scene, n_devices: int = 1) -> tuple[int, int]:
     """(pixels per chunk, number of chunks per device) for the scene's chunk size
-    (camera rays per chunk, `chunk_size`)."""
+    (camera rays per chunk, `chunk_size`): as few chunks as that size allows, with the
+    pixels spread evenly over them (the last chunk's padding pixels cost as much as real
+    ones: 24x24 pixels at 16 spp in chunks of 4096 rays are 3 chunks of 192 pixels, not
+    of 256 with a third of the last one padding)."""
     P = math.ceil(scene.camera.width * scene.camera.height / n_devices)
     rays = scene.settings.spp * (2 ** n_steps(scene) if scene.settings.branching == "tree" else 1)
     ppc = max(1, min(P, chunk_size(scene) // rays))
-    return ppc, math.ceil(P / ppc)
+    n = math.ceil(P / ppc)
+    return math.ceil(P / n), n
 
 
 def _progress(i, n):

@@ -50,10 +50,11 @@ current coefficients, so a fixed-key render is a smooth function of sigma_a, sig
 g (Russian roulette uses the frozen weights too). Derivatives: forward mode (`jax.jvp`,
 what the fitter uses). The walk is a `lax.while_loop`, which reverse mode (`jax.grad`)
 cannot differentiate; memory stays bounded by the chunk whatever the path lengths.
-Under Whitted transport a batch's walks are compacted (`walk_batch`), so that the
-finished ones stop costing iterations (the same numbers, path by path): a narrow pool
-fed with the walks still running where the walk's body does next-event estimation, a
-narrower batch once few run otherwise.
+A batch's walks are compacted (`walk_batch`), so that the finished ones stop costing
+iterations (the same numbers, path by path): under Whitted transport the running walks
+are packed at the front of the batch and stepped in tiles of a few lanes; under path
+transport a narrower batch once few run; where the walk's body does next-event
+estimation (either transport) a narrow pool fed with the walks still running.
 """
 
 from __future__ import annotations
@@ -536,12 +537,20 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
 COMPACTION = "auto"
 """How the batched walks (Whitted and path transport) skip the iterations of finished ones
 (`walk_batch`; read when a render is traced: benchmarks/random_walk_compaction.py
-measures them): "pool" (one loop at a narrow width, fed with the running walks),
-"narrow" (the full width while many run, then a batch `COMPACT_FACTOR` times narrower:
-two copies of the walk's body in the program), "off" (the plain batched while_loop), or
-"auto": "pool" where the walk's body does next-event estimation (`body_does_nee`), else
-"narrow" (the faster of the two for each body, measured)."""
-COMPACTIONS = ("auto", "pool", "narrow", "off")
+measures them): "tiles" (the running walks packed at the front and stepped in tiles of
+a few lanes), "pool" (one loop at a narrow width, fed with the running walks), "narrow"
+(the full width while many run, then a batch `COMPACT_FACTOR` times narrower: two
+copies of the walk's body in the program), "off" (the plain batched while_loop), or
+"auto" (`auto_compaction`: the fastest for the scene, measured)."""
+COMPACTIONS = ("auto", "tiles", "pool", "narrow", "off")
+TILE_LANES = 32
+"""The lanes of a tile of "tiles" compaction ..."""
+TILE_LANES_NEE = 16
+"""... and where the walk's body does next-event estimation (measured: 1.8-2x faster
+than 32 there, where 32 and 64 are as fast as each other without it)."""
+TILE_REFILL = 0.5
+""""tiles": the running walks are packed again once no more than this fraction of the
+packed prefix's lanes still runs."""
 POOL_LANES = 64
 """The lanes "pool" compaction iterates at ..."""
 POOL_LANES_NEE = 32
@@ -579,6 +588,25 @@ def pool_width(scene: Scene, n: int) -> int:
     return min(n, POOL_LANES_NEE if body_does_nee(scene) else POOL_LANES)
 
 
+def auto_compaction(scene: Scene) -> str:
+    """The compaction "auto" picks (static, from benchmarks/random_walk_compaction.py;
+    docs/benchmarks.md "Compaction of finished walks"): "pool" where the walk's body does
+    next-event estimation (`body_does_nee`: a dear body, whose idle lanes cost more than
+    the loop's overhead per iteration, compiled once, where "tiles" and "narrow" compile
+    it twice); otherwise "tiles" under Whitted transport (with the large chunks the
+    automatic chunk size gives such scenes: `_integrator.AUTO_CHUNK_MIN_WALK_WHITTED`),
+    and "narrow" under path transport, whose walks run once per bounce step in the small
+    chunks that suit its paths."""
+    if body_does_nee(scene):
+        return "pool"
+    return "narrow" if scene.settings.transport == "path" else "tiles"
+
+
+def tile_width(scene: Scene, n: int) -> int:
+    """The lanes of a tile of "tiles" compaction for a batch of n walks (static)."""
+    return min(n, TILE_LANES_NEE if body_does_nee(scene) else TILE_LANES)
+
+
 def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, seed, pids,
                compaction: str = "auto"):
     """Follow every path of a batch (leading axis R) through the random-walk medium it is
@@ -598,13 +626,15 @@ def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkSta
     Every path gets exactly the iterations, and so the random numbers, of its own walk (they
     are indexed by path and iteration): only the discarded work of finished lanes is
     skipped; values agree to rounding (the programs are fused differently). Forward-mode
-    derivatives pass (the gathers' indices depend on the primal paths only). ``"auto"``
-    is "pool" where the body does next-event estimation (`body_does_nee`: a dear body,
-    whose idle lanes cost more than the loop's overhead per iteration), else "narrow"."""
+    derivatives pass (the gathers' indices depend on the primal paths only). With
+    ``"tiles"`` (`_tiled_loop`) the running walks are packed at the front of the batch
+    and stepped in tiles of `tile_width` lanes (16 or 32) over the packed prefix, which
+    shrinks as walks end: the tail of a long walk costs a tile's iteration, not the
+    batch's, so large batches pay off. ``"auto"`` is `auto_compaction`."""
     if compaction not in COMPACTIONS:
         raise ValueError(f"compaction must be one of {COMPACTIONS}, got {compaction!r}")
     if compaction == "auto":
-        compaction = "pool" if body_does_nee(scene) else "narrow"
+        compaction = auto_compaction(scene)
     start, active, body, finish = _walk_fns(scene, table, med, seed)
     vstart, vactive, vbody, vfinish = (jax.vmap(f) for f in (start, active, body, finish))
 
@@ -617,6 +647,8 @@ def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkSta
     R = pids.shape[0]
     if compaction == "pool":
         c = _pool_loop(c, vactive, masked, pool_width(scene, R))
+    elif compaction == "tiles":
+        c = _tiled_loop(c, vactive, vbody, tile_width(scene, R))
     else:
         c = _narrowing_loop(c, vactive, masked, compaction_widths(R) if compaction == "narrow" else (R,))
     return vfinish(c)
@@ -645,6 +677,69 @@ def _first_lanes(on, width: int):
     rank = jnp.where(on, r_on, r_on[-1] + jnp.cumsum(1 - k))
     perm = jnp.zeros((n,), jnp.int32).at[rank].set(jnp.arange(n, dtype=jnp.int32), unique_indices=True)
     return perm[:width]
+
+
+def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None):
+    """Iterate the batched walk on the carry batch c (leading axis n) in tiles of `width`
+    lanes (one copy of the body, compiled at that width), with the running walks packed
+    at the front: each sweep steps the tiles of the packed prefix once; when no more than
+    `refill` (`TILE_REFILL` by default) of the prefix's lanes still run, the carry is
+    packed again (running lanes first, a stable partition: O(n), a few times per chunk)
+    and the prefix shrinks to the tiles they fill. Lanes past the prefix have finished,
+    and a finished walk never runs again, so each walk gets exactly its own iterations.
+    The lanes are put back in their order at the end."""
+    refill = TILE_REFILL if refill is None else refill
+    n = jax.tree_util.tree_leaves(c)[0].shape[0]
+
+    def select(on, new, old):
+        return jax.tree_util.tree_map(lambda x, y: jnp.where(on.reshape(on.shape + (1,) * (x.ndim - 1)), x, y), new, old)
+
+    if width >= n:
+        return _staging.while_loop(lambda c: jnp.any(vactive(c)), lambda c: select(vactive(c), vbody(c), c), c)
+    n_pad = -(-n // width) * width
+    if n_pad > n:  # padding lanes (copies of lane 0) never run: `order` marks them
+        c = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.broadcast_to(a[:1], (n_pad - n, *a.shape[1:]))]), c)
+
+    def running(c, order):
+        return vactive(c) & (order < n)
+
+    def pack(c, order):
+        on = running(c, order)
+        perm = _first_lanes(on, n_pad)
+        m = jnp.sum(on, dtype=jnp.int32)
+        return jax.tree_util.tree_map(lambda a: a[perm], c), order[perm], -(-m // width) * width
+
+    def sweep_into(a, b, order, p):
+        """One iteration of every tile of the prefix [0, p), read from a, written into b
+        (two buffers: XLA updates b in place, where one buffer read and written by the
+        tiles is copied whole at every tile). Returns (b, running lanes)."""
+
+        def tile(j, s):
+            b, m = s
+            lo = j * width
+            sub = jax.tree_util.tree_map(lambda x: jax.lax.dynamic_slice_in_dim(x, lo, width), a)
+            o_sub = jax.lax.dynamic_slice_in_dim(order, lo, width)
+            new = select(running(sub, o_sub), vbody(sub), sub)
+            m = m + jnp.sum(running(new, o_sub), dtype=jnp.int32)
+            return jax.tree_util.tree_map(lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y, lo, 0), b, new), m
+
+        return _staging.fori_loop(0, p // width, tile, (b, jnp.asarray(0, jnp.int32)))
+
+    def sweeps(s):
+        a, b, order, p, _ = s
+        b, m = sweep_into(a, b, order, p)
+        a, m = sweep_into(b, a, order, p)  # where none ran after the first, a copy of b's prefix
+
+        def repack(a, order):
+            a, order, p = pack(a, order)
+            return a, a, order, p
+
+        return (*jax.lax.cond((m <= refill * p) & (p > width), repack, lambda a, o: (a, b, o, p), a, order), m)
+
+    c, order, p = pack(c, jnp.arange(n_pad, dtype=jnp.int32))
+    c, _, order, _, _ = _staging.while_loop(lambda s: s[4] > 0, sweeps, (c, c, order, p, p))
+    where = jnp.zeros((n_pad,), jnp.int32).at[order].set(jnp.arange(n_pad, dtype=jnp.int32), unique_indices=True)
+    return jax.tree_util.tree_map(lambda a: a[where[:n]], c)
 
 
 def _pool_loop(c, vactive, masked, width: int):

@@ -12,7 +12,8 @@ import pytest
 
 import render
 from render import _bench
-from render._integrator import (AUTO_CHUNK_MAX, AUTO_CHUNK_MIN, AUTO_CHUNK_MIN_WALK, AUTO_CHUNK_QUERIES, AUTO_CHUNK_QUERIES_OTHER,
+from render._integrator import (AUTO_CHUNK_MAX, AUTO_CHUNK_MIN, AUTO_CHUNK_MIN_WALK, AUTO_CHUNK_MIN_WALK_WHITTED,
+                                AUTO_CHUNK_QUERIES, AUTO_CHUNK_QUERIES_OTHER,
                                 auto_chunk_size, chunk_layout, chunk_size, ray_queries_per_ray)
 
 HERE = os.path.dirname(__file__)
@@ -109,8 +110,29 @@ def test_auto_leaves_the_random_walk_room_to_compact():
     assert ray_queries_per_ray(walk) * AUTO_CHUNK_MIN_WALK > AUTO_CHUNK_QUERIES["cpu"]  # the floor, not the budget
     assert auto_chunk_size(walk, "cpu") == AUTO_CHUNK_MIN_WALK
     assert len(rw.compaction_widths(AUTO_CHUNK_MIN_WALK)) == 2 and len(rw.compaction_widths(AUTO_CHUNK_MIN)) == 1
-    milk = render.load_scene(MILK, sss_model="random_walk")  # above the floor: the rule's own
-    assert auto_chunk_size(milk, "cpu") > AUTO_CHUNK_MIN_WALK
+    assert rw.auto_compaction(walk) == "narrow"
+
+
+def test_auto_gives_whitted_random_walks_large_chunks():
+    """Under Whitted transport the walks are compacted in tiles, which large chunks suit
+    (AUTO_CHUNK_MIN_WALK_WHITTED rays at least), unless the scene also has a material
+    shaded by a BSSRDF at its surface (its shading wants the rule's small chunks)."""
+    import render._random_walk as rw
+
+    milk = render.load_scene(MILK, sss_model="random_walk")
+    assert auto_chunk_size(milk, "cpu") == AUTO_CHUNK_MIN_WALK_WHITTED > AUTO_CHUNK_MIN_WALK
+    assert rw.auto_compaction(milk) == "tiles" and AUTO_CHUNK_MIN_WALK_WHITTED > 16 * rw.tile_width(milk, 65536)
+    assert auto_chunk_size(milk, "gpu") == auto_chunk_size(render.load_scene(MILK, sss_model="random_walk",
+                                                                             transport="path"), "gpu")
+    import tomllib
+
+    with open(MILK, "rb") as f:
+        d = tomllib.load(f)
+    d["materials"]["milk"]["model"] = "random_walk"
+    d["materials"]["skim"] = dict(d["materials"]["milk"], preset="skimmilk", model="dipole")
+    d["shapes"].append(dict(d["shapes"][0], center=[25.0, 0.0, 0.0], material="skim"))
+    mixed = render.scene_from_dict(d)  # a random walk and a dipole: the rule's own, at least 64
+    assert AUTO_CHUNK_MIN_WALK == auto_chunk_size(mixed, "cpu") < AUTO_CHUNK_MIN_WALK_WHITTED
 
 
 # -- explicit values win -----------------------------------------------------------------

@@ -1,6 +1,6 @@
 """Compaction of finished walks (render/_random_walk.py `walk_batch`, under Whitted and
 path transport): it skips the iterations a batched while_loop spends on lanes whose walk
-has ended, and changes no path's numbers. Both methods ("pool" and "narrow") are
+has ended, and changes no path's numbers. Each method ("tiles", "pool" and "narrow") is
 compared against the plain batched while_loop ("off"), the same scene and key: the
 walks' counters are equal exactly, the images and the forward-mode derivatives the
 fitter uses (`jax.jvp` through the gathers and scatters) to rounding."""
@@ -31,13 +31,13 @@ SCENE = {
 }
 
 
-def _scene():
+def _scene(dtype=jnp.float32):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return render.scene_from_dict(SCENE, dtype=jnp.float32)
+        return render.scene_from_dict(SCENE, dtype=dtype)
 
 
-def _each(fn, monkeypatch, methods=("off", "pool", "narrow")):
+def _each(fn, monkeypatch, methods=("off", "tiles", "pool", "narrow")):
     """fn() traced with each compaction method (the setting is read when traced: caches
     cleared so that each is traced again)."""
     out = []
@@ -87,8 +87,50 @@ def test_pool_loop_gives_every_lane_the_plain_loops_iterations(width):
     np.testing.assert_array_equal(np.asarray(pooled[0]), np.asarray(n))
 
 
+def _toy_walk(n_lanes, seed=0):
+    """Lane i runs n_i iterations (0 to 29), each of which mixes its value with the
+    iteration count (order matters); (carry, active, unmasked body, masked body)."""
+    n = jnp.asarray(np.random.default_rng(seed).integers(0, 30, n_lanes), jnp.int32)
+    c0 = (jnp.zeros(n_lanes, jnp.int32), jnp.arange(n_lanes, dtype=jnp.float32), n, jnp.zeros((n_lanes, 2), bool))
+
+    def vactive(c):
+        return c[0] < c[2]
+
+    def vbody(c):
+        return c[0] + 1, c[1] * 1.5 + c[0].astype(jnp.float32), c[2], c[3] ^ (c[0] % 2 == 0)[:, None]
+
+    def masked(c):
+        on = vactive(c)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(on.reshape(on.shape + (1,) * (a.ndim - 1)), a, b), vbody(c), c)
+
+    return c0, vactive, vbody, masked
+
+
+@pytest.mark.parametrize("n_lanes, width, refill", [(40, 1, 0.5), (40, 3, 0.5), (40, 8, 0.5), (40, 8, 0.9),
+                                                    (40, 8, 0.0), (64, 16, 0.5), (40, 40, 0.5), (40, 64, 0.5)])
+def test_tiled_loop_gives_every_lane_the_plain_loops_iterations(n_lanes, width, refill):
+    """The tiled loop at any tile width (one that does not divide the batch: padding
+    lanes; one wider than the batch: the plain loop) and refill fraction (0: packed
+    once; 0.9: packed again after almost every sweep) gives every lane the plain batched
+    loop's result exactly, in the lanes' own order."""
+    c0, vactive, vbody, masked = _toy_walk(n_lanes)
+    plain = jax.lax.while_loop(lambda c: jnp.any(vactive(c)), masked, c0)
+    tiled = jax.jit(lambda c: rw._tiled_loop(c, vactive, vbody, width, refill))(c0)
+    for a, b in zip(plain, tiled):
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
+    np.testing.assert_array_equal(np.asarray(tiled[0]), np.asarray(c0[2]))
+
+
+def test_tiled_loop_with_no_walk_to_run_returns_the_batch_as_it_is():
+    c0, vactive, vbody, _ = _toy_walk(40)
+    c0 = (c0[0], c0[1], jnp.zeros_like(c0[2]), c0[3])
+    tiled = jax.jit(lambda c: rw._tiled_loop(c, vactive, vbody, 8))(c0)
+    for a, b in zip(c0, tiled):
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
+
+
 def test_an_unknown_method_is_refused():
-    with pytest.raises(ValueError, match=r"compaction must be one of \('auto', 'pool', 'narrow', 'off'\), got 'fast'"):
+    with pytest.raises(ValueError, match=r"compaction must be one of \('auto', 'tiles', 'pool', 'narrow', 'off'\), got 'fast'"):
         rw.walk_batch(None, None, None, None, None, None, None, jnp.zeros(4), "fast")
 
 
@@ -96,10 +138,14 @@ def test_an_unknown_method_is_refused():
 def test_compaction_changes_no_number_nor_derivative(monkeypatch):
     """The image and the forward-mode derivatives (what the fitter's Jacobian is made of:
     jvp along log sigma_s and log sigma_a, sampling frozen) with each compaction method
-    equal those without, to float32 rounding (the programs are fused differently;
-    measured: at most 1 ulp), and the walk's counters exactly. Slow: compiles the jvp of
-    the walk three times (minutes on the loaded 2-core machine)."""
-    scene = _scene().with_frozen_sampling()
+    equal those without, to rounding, and the walk's counters exactly. In float64: the
+    programs are fused differently (the tiles are 16 lanes wide), and in float32 one
+    pixel of 108 was 1.3e-6 apart with the tiles (15 ulp: a pixel sums the light
+    estimates of dozens of scattering events); in float64 the same rounding is below
+    1e-12, while one path's numbers mixed up with another's would change a pixel by its
+    whole contribution (an eighth of it at 8 spp). Slow: compiles the jvp of the walk
+    four times (minutes on the 2-core machine)."""
+    scene = _scene(jnp.float64).with_frozen_sampling()
 
     def f(x):
         s = scene.with_material("m", sigma_s=jnp.exp(x[:3]), sigma_a=jnp.exp(x[3:]))
@@ -107,8 +153,8 @@ def test_compaction_changes_no_number_nor_derivative(monkeypatch):
         return (sum(out[c] for c in ("specular", "diffuse", "diffusion", "single")),
                 out["walk_events"], out["walk_iterations"])
 
-    x = jnp.log(jnp.asarray([2.0, 4.0, 8.0, 0.1, 0.2, 0.4], jnp.float32))
-    v = jnp.asarray([1.0, -0.5, 0.25, 0.5, 1.0, -1.0], jnp.float32)
+    x = jnp.log(jnp.asarray([2.0, 4.0, 8.0, 0.1, 0.2, 0.4], jnp.float64))
+    v = jnp.asarray([1.0, -0.5, 0.25, 0.5, 1.0, -1.0], jnp.float64)
     off, *compacted = _each(lambda: jax.jit(lambda x, v: jax.jvp(f, (x,), (v,)))(x, v), monkeypatch)
     (img0, ev0, it0), (dimg0, _, _) = off
     assert ev0.max() > 4, "the test needs walks long enough to be compacted"
@@ -117,20 +163,26 @@ def test_compaction_changes_no_number_nor_derivative(monkeypatch):
     for (img1, ev1, it1), (dimg1, _, _) in compacted:
         np.testing.assert_array_equal(ev1, ev0)
         np.testing.assert_array_equal(it1, it0)
-        np.testing.assert_allclose(img1, img0, rtol=1e-6, atol=1e-7)
-        np.testing.assert_allclose(dimg1, dimg0, rtol=1e-5, atol=1e-6 * scale)
+        np.testing.assert_allclose(img1, img0, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(dimg1, dimg0, rtol=1e-10, atol=1e-12 * scale)
 
 
-def test_auto_pools_where_the_body_does_next_event_estimation():
-    """"auto": the pool where the walk's body estimates lights (the dear body), the
-    narrowing batch otherwise (benchmarks/random_walk_compaction.py measured both)."""
+def test_auto_pools_where_the_body_does_next_event_estimation_and_tiles_under_whitted():
+    """"auto": the pool where the walk's body estimates lights (the dear body, compiled
+    once); otherwise tiles under Whitted transport and the narrowing batch under path
+    transport (benchmarks/random_walk_compaction.py measured each)."""
     s = _scene()  # a point light outside the sphere: the body connects to it
     assert rw.body_does_nee(s) and rw.pool_width(s, 4096) == rw.POOL_LANES_NEE
+    assert rw.auto_compaction(s) == rw.auto_compaction(s.with_settings(transport="path")) == "pool"
+    assert rw.tile_width(s, 4096) == rw.TILE_LANES_NEE
     dark = dict(SCENE, lights=[{"type": "environment", "radiance": 0.3}])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         sky = render.scene_from_dict(dark, dtype=jnp.float32)
     assert not rw.body_does_nee(sky) and rw.pool_width(sky, 4096) == rw.POOL_LANES
+    assert rw.auto_compaction(sky) == "tiles" and rw.tile_width(sky, 4096) == rw.TILE_LANES
+    assert rw.auto_compaction(sky.with_settings(transport="path")) == "narrow"
+    assert rw.tile_width(sky, 16) == 16
     assert rw.body_does_nee(sky.with_settings(walk_nee=True))  # the sky sampled from inside
     assert rw.pool_width(sky, 16) == 16
 
