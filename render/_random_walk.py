@@ -681,11 +681,11 @@ def _first_lanes(on, width: int):
 
 def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None):
     """Iterate the batched walk on the carry batch c (leading axis n) in tiles of `width`
-    lanes (one copy of the body, compiled at that width), with the running walks packed
-    at the front: each sweep steps the tiles of the packed prefix once; when no more than
-    `refill` (`TILE_REFILL` by default) of the prefix's lanes still run, the carry is
-    packed again (running lanes first, a stable partition: O(n), a few times per chunk)
-    and the prefix shrinks to the tiles they fill. Lanes past the prefix have finished,
+    lanes (the body compiled at that width, in two sweeps: `sweep_into`), with the
+    running walks packed at the front: each sweep steps the tiles of the packed prefix
+    once; when no more than `refill` (`TILE_REFILL` by default) of the prefix's lanes
+    still run, the carry is packed again (running lanes first, a stable partition: O(n),
+    a few times per chunk) and the prefix shrinks to the tiles they fill. Lanes past the prefix have finished,
     and a finished walk never runs again, so each walk gets exactly its own iterations.
     The lanes are put back in their order at the end."""
     refill = TILE_REFILL if refill is None else refill
