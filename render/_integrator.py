@@ -529,15 +529,18 @@ def chunk_size(scene: Scene) -> int:
 
 def chunk_layout(scene: Scene, n_devices: int = 1) -> tuple[int, int]:
     """(pixels per chunk, number of chunks per device) for the scene's chunk size
-    (camera rays per chunk, `chunk_size`): as few chunks as that size allows, with the
-    pixels spread evenly over them (the last chunk's padding pixels cost as much as real
+    (camera rays per chunk, `chunk_size`), with the image's pixels spread evenly over
+    the chunks that size needs (the last chunk's padding pixels cost as much as real
     ones: 24x24 pixels at 16 spp in chunks of 4096 rays are 3 chunks of 192 pixels, not
-    of 256 with a third of the last one padding)."""
-    P = math.ceil(scene.camera.width * scene.camera.height / n_devices)
+    of 256 with a third of the last one padding). The spread is over the whole image, so
+    that one and two devices run chunks of the same width (the same program per chunk:
+    the same image bit for bit) wherever the chunk is narrower than a device's share."""
+    P_all = scene.camera.width * scene.camera.height
+    P = math.ceil(P_all / n_devices)
     rays = scene.settings.spp * (2 ** n_steps(scene) if scene.settings.branching == "tree" else 1)
     ppc = max(1, min(P, chunk_size(scene) // rays))
-    n = math.ceil(P / ppc)
-    return math.ceil(P / n), n
+    ppc = math.ceil(P_all / math.ceil(P_all / ppc))
+    return ppc, math.ceil(P / ppc)
 
 
 def _progress(i, n):
