@@ -639,9 +639,7 @@ def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkSta
     vstart, vactive, vbody, vfinish = (jax.vmap(f) for f in (start, active, body, finish))
 
     def masked(c):
-        on = vactive(c)
-        new = vbody(c)
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(on.reshape(on.shape + (1,) * (a.ndim - 1)), a, b), new, c)
+        return _select(vactive(c), vbody(c), c)
 
     c = vstart(st, ev, ws, pids)
     R = pids.shape[0]
@@ -652,6 +650,11 @@ def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkSta
     else:
         c = _narrowing_loop(c, vactive, masked, compaction_widths(R) if compaction == "narrow" else (R,))
     return vfinish(c)
+
+
+def _select(on, new, old):
+    """The batch `new` where the lane mask on (leading axis) is set, `old` elsewhere."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(on.reshape(on.shape + (1,) * (x.ndim - 1)), x, y), new, old)
 
 
 def _narrowing_loop(c, vactive, masked, widths):
@@ -691,11 +694,8 @@ def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None):
     refill = TILE_REFILL if refill is None else refill
     n = jax.tree_util.tree_leaves(c)[0].shape[0]
 
-    def select(on, new, old):
-        return jax.tree_util.tree_map(lambda x, y: jnp.where(on.reshape(on.shape + (1,) * (x.ndim - 1)), x, y), new, old)
-
     if width >= n:
-        return _staging.while_loop(lambda c: jnp.any(vactive(c)), lambda c: select(vactive(c), vbody(c), c), c)
+        return _staging.while_loop(lambda c: jnp.any(vactive(c)), lambda c: _select(vactive(c), vbody(c), c), c)
     n_pad = -(-n // width) * width
     if n_pad > n:  # padding lanes (copies of lane 0) never run: `order` marks them
         c = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.broadcast_to(a[:1], (n_pad - n, *a.shape[1:]))]), c)
@@ -719,7 +719,7 @@ def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None):
             lo = j * width
             sub = jax.tree_util.tree_map(lambda x: jax.lax.dynamic_slice_in_dim(x, lo, width), a)
             o_sub = jax.lax.dynamic_slice_in_dim(order, lo, width)
-            new = select(running(sub, o_sub), vbody(sub), sub)
+            new = _select(running(sub, o_sub), vbody(sub), sub)
             m = m + jnp.sum(running(new, o_sub), dtype=jnp.int32)
             return jax.tree_util.tree_map(lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y, lo, 0), b, new), m
 
