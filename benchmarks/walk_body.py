@@ -1,0 +1,91 @@
+"""What a random walk's iterations cost (render/_random_walk.py): how long milk_sphere's
+walks are, and the walk's body alone at several batch widths, every lane running.
+
+    python benchmarks/walk_body.py [--widths 32,128,1024,8192] [--iters 64]
+
+1. Walk lengths: milk_sphere with `--sss-model random_walk` at 96x96, 1 spp (one camera
+   path per pixel, so the `walk_iterations` AOV is one path's count): median, 90th,
+   99th percentile and the longest among the paths that walk.
+2. The body: `--iters` iterations of the vmapped walk body (`_walk_fns`, no masking, no
+   compaction) over W paths started inside the sphere, compiled once per width; the
+   median of 5 runs per width, and time = a + b W through the two narrowest widths (a:
+   the cost per iteration whatever the width, b: per lane), which is what a narrow tail
+   of walks pays.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import SCENES_DIR, machine_line, parser  # noqa: E402
+
+
+def main():
+    p = parser(__doc__)
+    p.add_argument("--widths", default="32,128,1024,8192")
+    p.add_argument("--iters", type=int, default=64)
+    args = p.parse_args()
+    if args.quick:
+        args.widths, args.iters = "32,128", 8
+    import jax
+    import jax.numpy as jnp
+
+    import render
+    import render._random_walk as rw
+    from render import _media
+    from render._geometry import layout
+    from render._integrator import Path, _empty_event
+
+    print(machine_line())
+    path = os.path.join(SCENES_DIR, "milk_sphere.toml")
+    scene = render.load_scene(path, dtype=jnp.float32, sss_model="random_walk", spp=1).with_camera(width=96, height=96)
+    it = np.asarray(render.render(scene, jax.random.key(5), aovs=True)["walk_iterations"]).ravel()
+    w = it[it > 0]
+    q = np.percentile(w, [50, 90, 99])
+    print(f"walk lengths (milk_sphere 96x96, 1 spp): {len(w)} of {len(it)} paths walk; iterations median "
+          f"{q[0]:.0f}, 90th percentile {q[1]:.0f}, 99th {q[2]:.0f}, longest {w.max():.0f}, mean {w.mean():.1f}")
+
+    table, med = _media.media_table(scene), rw.media(scene)
+    M = layout(scene.structure).n_media
+    print("| width (lanes) | ms per iteration | lane-iterations/s |")
+    print("|---|---|---|")
+    widths = [int(x) for x in args.widths.split(",")]
+    per = []
+    for W in widths:
+        d = jax.random.normal(jax.random.key(3), (W, 3))
+        d = d / jnp.linalg.norm(d, axis=1, keepdims=True)
+        st = Path(o=jnp.zeros((W, 3)), d=d, thr=jnp.ones((W, 3)), inside=jnp.ones((W, M), bool),
+                  last=-jnp.ones((W,), jnp.int32), inward=jnp.zeros((W,), bool), depth=jnp.zeros((W,), jnp.int32),
+                  alive=jnp.ones((W,), bool), L=jnp.zeros((W, 3)))
+        ev = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (W, *x.shape)), _empty_event(scene))
+        ws, pids = rw.empty_stats(scene, W), jnp.arange(W, dtype=jnp.uint32)
+
+        def f(st, ev, ws, pids):
+            start, _, body, _ = rw._walk_fns(scene, table, med, jnp.uint32(7))
+            c = jax.vmap(start)(st, ev, ws, pids)
+            c = jax.lax.fori_loop(0, args.iters, lambda i, c: jax.vmap(body)(c), c)
+            return c[0].L.sum() + c[0].thr.sum()
+
+        g = jax.jit(f).lower(st, ev, ws, pids).compile()
+        jax.block_until_ready(g(st, ev, ws, pids))
+        ts = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            jax.block_until_ready(g(st, ev, ws, pids))
+            ts.append(time.perf_counter() - t0)
+        t = float(np.median(ts)) / args.iters
+        per.append(t)
+        print(f"| {W} | {t * 1e3:.4f} | {W / t:.3g} |", flush=True)
+    (w0, t0), (w1, t1) = sorted(zip(widths, per))[:2]
+    b = (t1 - t0) / (w1 - w0)
+    print(f"through widths {w0} and {w1}: {(t0 - b * w0) * 1e6:.2f} us per iteration + {b * 1e6:.3f} us per lane "
+          "and iteration")
+
+
+if __name__ == "__main__":
+    main()
