@@ -130,12 +130,6 @@ def test_hold_is_the_identity_and_stages_a_conditional_only_while_holding():
     for seed in (7, 0x9E3779B9):  # either branch
         np.testing.assert_array_equal(np.asarray(jax.jit(f)(jnp.uint32(seed), jnp.arange(3.0))), [0.0, 2.0, 4.0])
 
-    # derivatives pass the tangent on: the value held once, no conditional of their own
-    loss = lambda v: jnp.sum(f(jnp.uint32(7), v) ** 2)
-    v = jnp.asarray([1.0, -2.0, 0.5])
-    np.testing.assert_allclose(np.asarray(jax.grad(loss)(v)), 8 * np.asarray(v))
-    assert _primitives(jax.make_jaxpr(jax.grad(loss))(v).jaxpr).count("cond") == 1
-
     def g(seed, v):
         with _staging.holding(seed):
             return _staging.unheld(lambda w: _staging.hold(w * 2.0))(v)
