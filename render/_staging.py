@@ -99,28 +99,10 @@ def hold(tree):
         return tree
     import jax.numpy as jnp
 
-    return _held(jnp.asarray(_TOKENS[-1]).astype(jnp.uint32), tree)
-
-
-@jax.custom_jvp
-def _held(token, tree):
-    import jax.numpy as jnp
-
+    t = jnp.asarray(_TOKENS[-1]).astype(jnp.uint32)
     # both branches give the value; the false one through a barrier, since JAX prunes a
     # conditional's outputs that both branches forward unchanged (XLA removes the barrier)
-    return jax.lax.cond(token != jnp.uint32(0x9E3779B9), lambda x: x, jax.lax.optimization_barrier, tree)
-
-
-@_held.defjvp
-def _held_jvp(primals, tangents):
-    """The primal held, its tangent passed on as it is: derivatives (forward or reverse)
-    carry no conditional of their own. Differentiated through the conditional, a test
-    of value_and_grad of a translucent render took 1.8x the time (272 s against 152 s
-    without holds, both under load: test_extremes.py::
-    test_translucent_extremes_finite_values_and_gradients[float32-0.01-0.05-0.1]); with
-    this rule 31 s against 32 s, run side by side."""
-    token, tree = primals
-    return _held(token, tree), tangents[1]
+    return jax.lax.cond(t != jnp.uint32(0x9E3779B9), lambda x: x, jax.lax.optimization_barrier, tree)
 
 
 def unheld(f):
