@@ -42,7 +42,7 @@ import jax.numpy as jnp
 
 import dipole
 
-from . import _media
+from . import _media, _staging
 from ._geometry import all_hits, dot, inside_media, layout, lookup, normalize, slot_normal
 from ._lights import beam_mask, n_random_lights, sample_lights, snell_cos, transmittance_to_light
 from ._sampling import onb, uniform
@@ -202,6 +202,8 @@ def _probe(scene: Scene, x_o, n_o, slot, u, sampler: RadiusSampler, mm):
     h = jnp.sqrt(jnp.maximum(r_max * r_max - r * r, 0)) / mm  # scene units
     phi = 2 * jnp.pi * u[4]
     start = x_o + (r / mm) * (jnp.cos(phi) * vx + jnp.sin(phi) * vy) - h * vz
+    # each read by many fusions below: computed once (`_staging.hold`)
+    start, vz, vx, vy, h, r, r_max = _staging.hold((start, vz, vx, vy, h, r, r_max))
     t0, t1, p0, p1 = all_hits(scene, start, vz)
     t0, t1, p0, p1 = t0[slot], t1[slot], p0[slot], p1[slot]
     ok0 = (t0 >= 0) & (t0 <= 2 * h)
@@ -213,6 +215,7 @@ def _probe(scene: Scene, x_o, n_o, slot, u, sampler: RadiusSampler, mm):
     t = jnp.where(jnp.isfinite(t), t, 0.0)
     x_i = start + t * vz
     n_i = slot_normal(scene, x_i, slot, part)
+    x_i, n_i, n_found = _staging.hold((x_i, n_i, n_found))
     d = (x_i - x_o) * mm
     axes = (n_o, s_ax, t_ax)
 
@@ -387,6 +390,7 @@ def single(scene: Scene, table, ev, seed, pid):
     _, cos_t, _ = dipole.fresnel_dielectric(cos_o, eta)
     ft_o = dipole.fresnel_transmittance(cos_o, eta)
     w_t = normalize(-ev.wo / eta + (cos_o / eta - cos_t) * ev.n)  # refracted view ray, inwards
+    w_t, ft_o = _staging.hold((w_t, ft_o))
     sigma_t = sa + ss
     sa_sg, ss_sg, _, _ = _sampling_coeffs(scene, mi, n_out)
     st_sg = sa_sg + ss_sg
@@ -403,6 +407,7 @@ def single(scene: Scene, table, ev, seed, pid):
         pdf_s = jnp.mean(dipole.scatter_distance_pdf(s_o, st_sg))
         inside = s_o / mm < t_view
         x = ev.p + (jnp.where(inside, s_o, 0.0) / mm) * w_t
+        x, s_o, pdf_s = _staging.hold((x, s_o, pdf_s))
         ls = sample_lights(scene, x, w_t, uj[2:].reshape(K, 2), env="sphere")
         if ls.wi.shape[0] == 0:
             return jnp.zeros(3, dt)
@@ -420,6 +425,7 @@ def single(scene: Scene, table, ev, seed, pid):
             x_i = x + t_ex * wl
             n_i = slot_normal(scene, x_i, ev.slot, jnp.where(use0, p0[ev.slot], p1[ev.slot]))
             cos_i = jnp.clip(dot(wl, n_i), 0, 1)  # the straight ray: the light's own direction
+            x_i, n_i, cos_i, t_ex, leaves = _staging.hold((x_i, n_i, cos_i, t_ex, leaves))
             ins_i = _outside_media(scene, x_i, ev.slot)
             n_out_i, _ = _media.current(table, ins_i)
             T, n_l = _light_transmittance(scene, table, x_i, wl, dist - t_ex, ev.slot, ins_i, lid)

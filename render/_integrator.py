@@ -126,7 +126,7 @@ def interact(scene: Scene, table: _media.MediaTable, st: Path, hit=None) -> Inte
     lay = layout(scene.structure)
     S = lay.n_slots
     max_depth = scene.settings.max_depth
-    hit = nearest_hit(scene, st.o, st.d, st.last, st.inward) if hit is None else hit
+    hit = _staging.hold(nearest_hit(scene, st.o, st.d, st.last, st.inward) if hit is None else hit)
     miss = hit.slot < 0
     is_light = hit.slot >= S
     L = st.L
@@ -154,6 +154,8 @@ def interact(scene: Scene, table: _media.MediaTable, st: Path, hit=None) -> Inte
     ins2 = _media.toggled(st.inside, med)
     n2, _ = _media.current(table, ins2)
     R, cos_t, _ = dipole.fresnel_dielectric(jnp.abs(cos_dn), n2 / n1)
+    # read by most fields of both children: computed once (`_staging.hold`)
+    p, n, thr, cos_dn, R, cos_t, iface, ins2 = _staging.hold((p, n, thr, cos_dn, R, cos_t, iface, ins2))
     refl = _reflect(st.d, n)
     refr = _refract(st.d, n_face, n1 / n2, jnp.abs(cos_dn), cos_t)
     can_scatter = st.depth < max_depth
@@ -169,6 +171,8 @@ def interact(scene: Scene, table: _media.MediaTable, st: Path, hit=None) -> Inte
         is_tr = is_tr & ~rw
     is_mirror = surf & (mtype == 1)
     is_diff = surf & (mtype == 0)
+    passthrough, is_diel, is_tr, is_mirror, is_diff, surf = _staging.hold(
+        (passthrough, is_diel, is_tr, is_mirror, is_diff, surf))
 
     # child r: pass-through, dielectric/translucent reflection, mirror bounce
     r_d = jnp.where(passthrough, st.d, refl)
@@ -402,7 +406,7 @@ def pixel_jitter(scene: Scene, seed, pix, s):
     pid = pix * spp + s
     sampler = scene.settings.sampler
     if sampler == "cmj":
-        return cmj(s, spp, hash3(seed, pix, 0x5EED), dt)
+        return _staging.hold(cmj(s, spp, _staging.hold(hash3(seed, pix, 0x5EED)), dt))
     u0 = uniform(seed, pid, DIM_PIXEL, dt)
     u1 = uniform(seed, pid, DIM_PIXEL + 1, dt)
     if sampler == "stratified":
@@ -413,7 +417,13 @@ def pixel_jitter(scene: Scene, seed, pix, s):
 @_staging.inlined
 def _render_pixels(scene: Scene, seed, pixels, aovs: bool):
     """Mean radiance (or every AOV) of each pixel index in `pixels` (P,), over spp samples.
-    The P * spp camera rays are traced as one batch, without nested jits (`_staging`)."""
+    The P * spp camera rays are traced as one batch, without nested jits (`_staging`),
+    with the values that many fusions read held in memory (`_staging.hold`, on the seed)."""
+    with _staging.holding(seed):
+        return _pixels(scene, seed, pixels, aovs)
+
+
+def _pixels(scene: Scene, seed, pixels, aovs: bool):
     cam = scene.camera
     spp = scene.settings.spp
     P = pixels.shape[0]

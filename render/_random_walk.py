@@ -449,6 +449,7 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
     def active(c):
         return in_walk(c[0]) & (c[3] < max_iters)
 
+    @_staging.unheld
     def body(c):
         st, ev, ws, k, thr_s, ratios, u_ch, pid = c
         i, _ = current(med, table, st.inside)

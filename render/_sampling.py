@@ -42,8 +42,9 @@ def to_unit(bits, dtype):
 
 
 def uniform(seed, path, dim, dtype):
-    """U[0,1) for (seed, path index, dimension); broadcasts over array arguments."""
-    return to_unit(hash3(seed, path, dim), dtype)
+    """U[0,1) for (seed, path index, dimension); broadcasts over array arguments. Held
+    (`_staging.hold`): computed once, not in every fusion that reads it."""
+    return _staging.hold(to_unit(hash3(seed, path, dim), dtype))
 
 
 def key_from_seed(seed: int):

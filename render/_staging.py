@@ -13,10 +13,25 @@ compiled program computes the same image (tests/test_staging.py checks it bit fo
 under an `inlined` function is staged through the wrappers here (`scan`, `fori_loop`,
 `while_loop`), which stage the loop as a loop and trace its body `inlined` again. A
 `lax.cond` needs none: with a traced predicate it is staged whatever the setting.
+
+`hold(x)` materialises a value that many fusions consume. XLA's CPU fusion duplicates a
+cheap elementwise producer into every fusion that reads it: the counter-based random
+numbers' integer hash was compiled into 33 fusions of glass_sphere's program and 67-72 of
+the translucent scenes', a probe ray's start point and axes into about 25 of the dipole's
+shading. An optimisation barrier does not stop it (XLA's CPU pipeline
+removes barriers before fusion); the result of a conditional is a buffer, which its
+consumers read. So `hold` passes its value through a `lax.cond` whose two branches both
+return it, on a predicate XLA cannot fold: the render's seed (`holding`, set around the
+per-chunk function), unbatched under the render's `vmap`s so that the conditional stays a
+conditional. The image is the same up to float32 rounding (XLA fuses the arithmetic
+differently); the programs hold 7-40 % less LLVM IR, XLA compiles glass_sphere,
+milk_sphere and glass_of_milk in 0.56-0.87x the time and they render in 0.56-1.02x
+(benchmarks/held_values.py; docs/benchmarks.md "Held values").
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 
 import jax
@@ -55,3 +70,68 @@ def while_loop(cond, body, init):
     """`jax.lax.while_loop`, staged as a loop even under `inlined`, both functions `inlined`."""
     with jax.disable_jit(False):
         return jax.lax.while_loop(inlined(cond), inlined(body), init)
+
+
+HOLD = True
+"""Whether `hold` takes effect (read at trace time; tests/test_staging.py compares the
+image with and without)."""
+
+_TOKENS: list = []
+
+
+@contextlib.contextmanager
+def holding(token):
+    """Within this block (while tracing the render), `hold` materialises values. `token`
+    is a runtime uint32 scalar that no `vmap` inside the block batches (the render's
+    seed): the predicate of the conditionals, which XLA cannot fold."""
+    _TOKENS.append(token)
+    try:
+        yield
+    finally:
+        _TOKENS.pop()
+
+
+def hold(tree):
+    """`tree` unchanged, computed once into memory rather than recomputed inside each
+    fusion that consumes it (see the module docstring). Outside `holding`, inside
+    `unheld`, or with `HOLD` False, `tree` itself."""
+    if not HOLD or not _TOKENS or _TOKENS[-1] is None:
+        return tree
+    import jax.numpy as jnp
+
+    return _held(jnp.asarray(_TOKENS[-1]).astype(jnp.uint32), tree)
+
+
+@jax.custom_jvp
+def _held(token, tree):
+    import jax.numpy as jnp
+
+    # both branches give the value; the false one through a barrier, since JAX prunes a
+    # conditional's outputs that both branches forward unchanged (XLA removes the barrier)
+    return jax.lax.cond(token != jnp.uint32(0x9E3779B9), lambda x: x, jax.lax.optimization_barrier, tree)
+
+
+@_held.defjvp
+def _held_jvp(primals, tangents):
+    """The primal held, its tangent passed on as it is: derivatives (forward or reverse)
+    carry no conditional of their own. Differentiated through the conditional, a test
+    of value_and_grad of a translucent render took 1.8x the time (272 s against 152 s
+    without holds, both under load: test_extremes.py::
+    test_translucent_extremes_finite_values_and_gradients[float32-0.01-0.05-0.1]); with
+    this rule 31 s against 32 s, run side by side."""
+    token, tree = primals
+    return _held(token, tree), tangents[1]
+
+
+def unheld(f):
+    """f traced with `hold` off: for a loop body that runs many iterations on a few lanes
+    (the random walk's), where each conditional's fixed cost per iteration outweighs what
+    it saves (milk_sphere's walk rendered in 1.18x the time with its values held, and
+    compiled in 1.05x: benchmarks/held_values.py)."""
+
+    @functools.wraps(f)
+    def g(*args, **kwargs):
+        with holding(None):
+            return f(*args, **kwargs)
+
+    return g

@@ -101,3 +101,63 @@ def test_every_loop_of_the_renderer_is_staged():
                 if loop.search(code) and "above _staging.inlined" not in line:  # the chunk loops
                     found.append(f"{os.path.basename(path)}:{i}: {line.strip()}")
     assert not found, found
+
+
+# -- held values (`_staging.hold`) -------------------------------------------------------------
+
+HASH_CONSTANT = "constant(2146121005)"  # 0x7FEB352D, the first multiplier of the hash (`_sampling._mix`)
+
+
+def _compiled(scene, key, hold: bool, monkeypatch):
+    from render._bench import compile_render
+
+    monkeypatch.setattr(_staging, "HOLD", hold)
+    jax.clear_caches()
+    c = compile_render(scene, key)
+    image = np.asarray(c(scene, key))
+    jax.clear_caches()
+    return c.compiled.compiled.as_text(), image
+
+
+def test_hold_is_the_identity_and_stages_a_conditional_only_while_holding():
+    x = (jnp.arange(3.0), jnp.asarray([True, False]))
+    assert _staging.hold(x) is x  # outside `holding`: nothing staged
+    def f(seed, v):
+        with _staging.holding(seed):
+            return _staging.hold(jax.vmap(lambda a: a * 2.0)(v))
+    jaxpr = jax.make_jaxpr(jax.vmap(f, in_axes=(None, 0)))(jnp.uint32(7), jnp.ones((4, 3)))
+    assert _primitives(jaxpr.jaxpr).count("cond") == 1  # the seed is unbatched: a conditional, not a select
+    for seed in (7, 0x9E3779B9):  # either branch
+        np.testing.assert_array_equal(np.asarray(jax.jit(f)(jnp.uint32(seed), jnp.arange(3.0))), [0.0, 2.0, 4.0])
+
+    # derivatives pass the tangent on: the value held once, no conditional of their own
+    loss = lambda v: jnp.sum(f(jnp.uint32(7), v) ** 2)
+    v = jnp.asarray([1.0, -2.0, 0.5])
+    np.testing.assert_allclose(np.asarray(jax.grad(loss)(v)), 8 * np.asarray(v))
+    assert _primitives(jax.make_jaxpr(jax.grad(loss))(v).jaxpr).count("cond") == 1
+
+    def g(seed, v):
+        with _staging.holding(seed):
+            return _staging.unheld(lambda w: _staging.hold(w * 2.0))(v)
+    assert "cond" not in _primitives(jax.make_jaxpr(g)(jnp.uint32(7), jnp.ones(3)).jaxpr)
+
+
+@pytest.mark.parametrize("name, kw", [("glass_sphere", {}), ("milk_sphere", {}),
+                                      pytest.param("milk_sphere", dict(sss_model="random_walk"), marks=pytest.mark.slow)],
+                         ids=["glass_sphere", "milk_sphere", "milk_sphere-random_walk"])
+def test_held_values_are_computed_once_and_change_only_rounding(monkeypatch, name, kw):
+    """With `hold` the random numbers' hash is compiled into a few fusions, not into
+    every one that reads them (XLA duplicates cheap producers), and the float64 image is
+    the same up to rounding (XLA fuses the arithmetic differently). The random walk's
+    body is `unheld`: there the hash is held only outside the walk."""
+    scene = render.load_scene(os.path.join(SCENES, f"{name}.toml"), width=8, height=6, spp=2,
+                              dtype=jnp.float64, **kw)
+    key = jax.random.key(3)
+    held_text, held = _compiled(scene, key, True, monkeypatch)
+    plain_text, plain = _compiled(scene, key, False, monkeypatch)
+    n_held, n_plain = held_text.count(HASH_CONSTANT), plain_text.count(HASH_CONSTANT)
+    walk = kw.get("sss_model") == "random_walk"
+    assert 1 <= n_held < n_plain and (walk or (n_held <= 8 and n_plain >= 3 * n_held)), (n_held, n_plain)
+    assert held_text.count(" conditional(") > plain_text.count(" conditional(")
+    assert np.all(np.isfinite(held)) and np.any(held > 0)
+    np.testing.assert_allclose(held, plain, rtol=1e-12, atol=1e-15)
