@@ -111,14 +111,19 @@ def _held(token, tree):
     return jax.lax.cond(token != jnp.uint32(0x9E3779B9), lambda x: x, jax.lax.optimization_barrier, tree)
 
 
-@_held.defjvp
+@functools.partial(_held.defjvp, symbolic_zeros=True)
 def _held_jvp(primals, tangents):
     """The primal held, its tangent passed on as it is: derivatives (forward or reverse)
     carry no conditional of their own. Differentiated through the conditional, a test
     of value_and_grad of a translucent render took 1.8x the time (272 s against 152 s
     without holds, both under load: test_extremes.py::
     test_translucent_extremes_finite_values_and_gradients[float32-0.01-0.05-0.1]); with
-    this rule 31 s against 32 s, run side by side."""
+    this rule 31 s against 32 s, run side by side.
+
+    Zero tangents stay symbolic (`symbolic_zeros=True`): a value that does not depend
+    on the parameters (a random number, a flag) keeps no tangent at all, as it had
+    without the hold. Instantiated, its zero met the guarded extremes downstream as
+    0 * inf (the derivative of a square root at 0): fit Jacobians got NaN rows."""
     token, tree = primals
     return _held(token, tree), tangents[1]
 

@@ -136,6 +136,16 @@ def test_hold_is_the_identity_and_stages_a_conditional_only_while_holding():
     np.testing.assert_allclose(np.asarray(jax.grad(loss)(v)), 8 * np.asarray(v))
     assert _primitives(jax.make_jaxpr(jax.grad(loss))(v).jaxpr).count("cond") == 1
 
+    # a held value without a tangent keeps none: the square root of a held 0 has a
+    # finite derivative in forward and reverse mode (an instantiated zero gives 0 * inf)
+    def h(v):
+        with _staging.holding(jnp.uint32(7)):
+            a, b = _staging.hold((2.0 * v, jnp.zeros(3)))
+        return jnp.sum(a + jnp.sqrt(b))
+    assert np.all(np.isfinite(np.asarray(jax.jvp(h, (v,), (jnp.ones(3),))[1])))
+    np.testing.assert_array_equal(np.asarray(jax.grad(h)(v)), 2.0 * np.ones(3))
+    np.testing.assert_array_equal(np.asarray(jax.jacfwd(h)(v)), 2.0 * np.ones(3))
+
     def g(seed, v):
         with _staging.holding(seed):
             return _staging.unheld(lambda w: _staging.hold(w * 2.0))(v)
