@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import dipole
 
 from . import _media, _staging
-from ._geometry import all_hits, dot, inside_media, layout, lookup, normalize, slot_normal
+from ._geometry import all_hits, dot, inside_media, layout, lookup, normalize, pick, row, slot_normal
 from ._lights import beam_mask, n_random_lights, sample_lights, snell_cos, transmittance_to_light
 from ._sampling import onb, uniform
 from ._scene import Scene
@@ -55,11 +55,17 @@ DIM_BEAM = 1 << 19  # probe points on the beams' footprints: DIM_BEAM + 2 (N k +
 _AXIS_P = (0.5, 0.25, 0.25)
 
 
+def _slots(scene: Scene):
+    """The translucent slots: the static values that a shading point's slot can take
+    here (`pick`, `lookup` and `slot_normal` read only those)."""
+    return tuple(int(s) for s in layout(scene.structure).translucent_slots)
+
+
 def _material(scene: Scene, slot):
     lay = layout(scene.structure)
     tr = scene.translucent
-    mi = jnp.clip(lookup(lay.mindex, slot, 0), 0, tr.ior.shape[0] - 1)
-    return mi, tr.sigma_a[mi], tr.sigma_s[mi], tr.g[mi], tr.ior[mi], tr.mm_per_unit[mi]
+    mi = jnp.clip(lookup(lay.mindex, slot, 0, _slots(scene)), 0, tr.ior.shape[0] - 1)
+    return mi, row(tr.sigma_a, mi), row(tr.sigma_s, mi), row(tr.g, mi), row(tr.ior, mi), row(tr.mm_per_unit, mi)
 
 
 def _sampling_coeffs(scene: Scene, mi, n_out):
@@ -67,7 +73,7 @@ def _sampling_coeffs(scene: Scene, mi, n_out):
     the frozen copy (`Scene.with_frozen_sampling`); never differentiated."""
     tab = scene.frozen_sampling if scene.frozen_sampling is not None else scene.translucent
     sg = jax.lax.stop_gradient
-    return sg(tab.sigma_a[mi]), sg(tab.sigma_s[mi]), sg(tab.g[mi]), sg(tab.ior[mi] / n_out)
+    return sg(row(tab.sigma_a, mi)), sg(row(tab.sigma_s, mi)), sg(row(tab.g, mi)), sg(row(tab.ior, mi) / n_out)
 
 
 def _outside_media(scene: Scene, p, slot):
@@ -76,7 +82,7 @@ def _outside_media(scene: Scene, p, slot):
     ins = inside_media(scene, p)
     if lay.n_media == 0:
         return ins
-    med = lookup(lay.medium, slot, -1)
+    med = lookup(lay.medium, slot, -1, _slots(scene))
     return ins & (jnp.arange(lay.n_media) != med)
 
 
@@ -148,12 +154,12 @@ def beam_point(scene: Scene, slot, k, u):
     phi = 2 * jnp.pi * u[1]
     q = dl.beam_origin[k] + rho * (jnp.cos(phi) * e1 + jnp.sin(phi) * e2)
     t0, t1, p0, p1 = all_hits(scene, q, d)
-    t0, t1, p0, p1 = t0[slot], t1[slot], p0[slot], p1[slot]
+    t0, t1, p0, p1 = (pick(a, slot, _slots(scene)) for a in (t0, t1, p0, p1))
     ok0 = jnp.isfinite(t0)
     t = jnp.where(ok0, t0, jnp.where(jnp.isfinite(t1), t1, 0.0))  # the entry (a plane has one root)
     part = jnp.where(ok0, p0, p1)
     x_i = q + t * d
-    n_i = slot_normal(scene, x_i, slot, part)
+    n_i = slot_normal(scene, x_i, slot, part, _slots(scene))
     cos_i = jnp.abs(dot(n_i, d))
     valid = (ok0 | jnp.isfinite(t1)) & (R > 0) & (cos_i > 0)
     area = jnp.pi * R * R
@@ -205,7 +211,7 @@ def _probe(scene: Scene, x_o, n_o, slot, u, sampler: RadiusSampler, mm):
     # each read by many fusions below: computed once (`_staging.hold`)
     start, vz, vx, vy, h, r, r_max = _staging.hold((start, vz, vx, vy, h, r, r_max))
     t0, t1, p0, p1 = all_hits(scene, start, vz)
-    t0, t1, p0, p1 = t0[slot], t1[slot], p0[slot], p1[slot]
+    t0, t1, p0, p1 = (pick(a, slot, _slots(scene)) for a in (t0, t1, p0, p1))
     ok0 = (t0 >= 0) & (t0 <= 2 * h)
     ok1 = (t1 >= 0) & (t1 <= 2 * h) & jnp.isfinite(t1)
     n_found = ok0.astype(x_o.dtype) + ok1.astype(x_o.dtype)
@@ -214,7 +220,7 @@ def _probe(scene: Scene, x_o, n_o, slot, u, sampler: RadiusSampler, mm):
     part = jnp.where(take1, p1, p0)
     t = jnp.where(jnp.isfinite(t), t, 0.0)
     x_i = start + t * vz
-    n_i = slot_normal(scene, x_i, slot, part)
+    n_i = slot_normal(scene, x_i, slot, part, _slots(scene))
     x_i, n_i, n_found = _staging.hold((x_i, n_i, n_found))
     d = (x_i - x_o) * mm
     axes = (n_o, s_ax, t_ax)
@@ -273,7 +279,7 @@ def diffusion(scene: Scene, table, ev, seed, pid):
 
         tab_value, tab_sampling = tables_for(scene, mi, n_out)
         rows = dipole.pbd_rows(sa, ss, tab_value)  # once per shading point
-        is_pbd = pbd_flags(scene)[mi]
+        is_pbd = row(pbd_flags(scene), mi)
         sp = pbd_sampler(coeffs_sg, tab_sampling)
         sampler = sp if sampler is None else _pick_sampler(is_pbd, sp, sampler)
     dims = DIM_BSSRDF + jnp.arange(N * (6 + 2 * K))
@@ -396,7 +402,8 @@ def single(scene: Scene, table, ev, seed, pid):
     st_sg = sa_sg + ss_sg
     # how far the refracted view ray runs inside before leaving the object
     t0v, t1v, _, _ = all_hits(scene, ev.p, w_t)
-    t_view = jnp.where(t1v[ev.slot] > 0, t1v[ev.slot], 0.0)
+    t1v = pick(t1v, ev.slot, _slots(scene))
+    t_view = jnp.where(t1v > 0, t1v, 0.0)
     dims = DIM_SINGLE + jnp.arange(N * (2 + 2 * K))
     u = uniform(seed, pid, dims, dt).reshape(N, 2 + 2 * K)
     flags = jnp.asarray([m.single_scattering for m in scene.structure.materials if m.mtype == "translucent"])
@@ -417,13 +424,14 @@ def single(scene: Scene, table, ev, seed, pid):
             # x is inside: the line leaves the solid at its first positive root (the far
             # root of a sphere or cylinder, the only root of a half-space); a direction
             # that never leaves a half-space gets no light
-            t0k, t1k = t0[ev.slot], t1[ev.slot]
+            t0k, t1k = pick(t0, ev.slot, _slots(scene)), pick(t1, ev.slot, _slots(scene))
             use0 = t0k > 0
             t_raw = jnp.where(use0, t0k, t1k)
             leaves = jnp.isfinite(t_raw) & (t_raw > 0)
             t_ex = jnp.where(leaves, t_raw, 0.0)
             x_i = x + t_ex * wl
-            n_i = slot_normal(scene, x_i, ev.slot, jnp.where(use0, p0[ev.slot], p1[ev.slot]))
+            part = jnp.where(use0, pick(p0, ev.slot, _slots(scene)), pick(p1, ev.slot, _slots(scene)))
+            n_i = slot_normal(scene, x_i, ev.slot, part, _slots(scene))
             cos_i = jnp.clip(dot(wl, n_i), 0, 1)  # the straight ray: the light's own direction
             x_i, n_i, cos_i, t_ex, leaves = _staging.hold((x_i, n_i, cos_i, t_ex, leaves))
             ins_i = _outside_media(scene, x_i, ev.slot)
@@ -445,7 +453,7 @@ def single(scene: Scene, table, ev, seed, pid):
         return jnp.where(inside, L / pdf_s, 0.0)
 
     est = jnp.mean(jax.vmap(one)(u), axis=0)
-    return jnp.where(flags[mi], est, 0.0)
+    return jnp.where(row(flags, mi), est, 0.0)
 
 
 def shade_translucent(scene: Scene, table, ev, seed, pid):
@@ -456,8 +464,8 @@ def shade_translucent(scene: Scene, table, ev, seed, pid):
     mats = [m for m in scene.structure.materials if m.mtype == "translucent"]
     mi = _material(scene, ev.slot)[0]
     if any(m.model == "pbd" for m in mats):
-        ss = jnp.where(jnp.asarray([m.single_scattering for m in mats])[mi], ss, 0.0)
+        ss = jnp.where(row(jnp.asarray([m.single_scattering for m in mats]), mi), ss, 0.0)
     if any(m.single_scattering and m.model == "dipole" for m in mats):
         j01 = single(scene, table, ev, seed, pid)
-        ss = jnp.where(jnp.asarray([m.model == "dipole" for m in mats])[mi], j01, ss)
+        ss = jnp.where(row(jnp.asarray([m.model == "dipole" for m in mats]), mi), j01, ss)
     return dd, ss, E

@@ -88,7 +88,7 @@ def sphere_hits(o, d, s: Spheres):
 
 
 def sphere_normal(p, s: Spheres, idx):
-    return normalize(p - s.center[idx])
+    return normalize(p - row(s.center, idx))
 
 
 def sphere_inside(p, s: Spheres):
@@ -107,7 +107,7 @@ def plane_hits(o, d, s: Planes):
 
 
 def plane_normal(p, s: Planes, idx):
-    return s.normal[idx] + 0 * p
+    return row(s.normal, idx) + 0 * p
 
 
 def plane_inside(p, s: Planes):
@@ -115,9 +115,9 @@ def plane_inside(p, s: Planes):
 
 
 def plane_uv(p, s: Planes, idx):
-    rel = p - s.point[idx]
-    u_axis = s.u_axis[idx]
-    v_axis = jnp.cross(s.normal[idx], u_axis)
+    rel = p - row(s.point, idx)
+    u_axis = row(s.u_axis, idx)
+    v_axis = jnp.cross(row(s.normal, idx), u_axis)
     return _dot3(rel, u_axis), _dot3(rel, v_axis)
 
 
@@ -169,8 +169,8 @@ def cylinder_hits(o, d, s: Cylinders):
 
 
 def cylinder_normal(p, s: Cylinders, idx, part):
-    a = s.axis[idx]
-    rel = p - s.base[idx]
+    a = row(s.axis, idx)
+    rel = p - row(s.base, idx)
     radial = rel - _dot3(rel, a)[..., None] * a
     n_side = normalize(radial)
     return jnp.where((part == 0)[..., None], n_side, jnp.where((part == 1)[..., None], -a, a))
@@ -236,11 +236,44 @@ def layout(structure: Structure) -> Layout:
     )
 
 
-def lookup(table: np.ndarray, idx, fill):
-    """table[idx] for a static per-slot table, `fill` where the table is empty."""
+def lookup(table: np.ndarray, idx, fill, among=None):
+    """table[idx] for a static per-slot table, `fill` where the table is empty. `among`:
+    the slots idx can be (static; default any). Where the table is the same at all of
+    them, that entry, with no gather (see `row`)."""
+    table = np.asarray(table)
     if len(table) == 0:
-        return jnp.full(jnp.shape(idx), fill, jnp.asarray(table).dtype)
+        return jnp.full(jnp.shape(idx), fill, table.dtype)
+    seen = table if among is None else table[np.asarray(among, np.int64)]
+    if len(seen) and np.all(seen == seen[0]):
+        return jnp.full(jnp.shape(idx), seen[0], table.dtype)
     return jnp.asarray(table)[jnp.clip(idx, 0, len(table) - 1)]
+
+
+def pick(x, idx, among=None):
+    """x[idx] along the first axis of a per-slot array x (S, ...), for a scalar index
+    that is one of the static slots `among` (default: any of the S). One candidate is a
+    static slice (so XLA drops the other shapes' computations); up to eight a chain of
+    selects, which fuses with its neighbours where a gather with a batched index would
+    not."""
+    among = list(range(x.shape[0])) if among is None else sorted(int(a) for a in among)
+    if len(among) == 1:
+        return x[among[0]]
+    if not among or len(among) > 8:
+        return x[idx]
+    out = x[among[0]]
+    for k in among[1:]:
+        out = jnp.where(idx == k, x[k], out)
+    return out
+
+
+def row(arr, idx):
+    """arr[idx] along the first axis, for a per-material or per-shape array and an index
+    in range (or clipped to it, as JAX clips a gather's). An array of one row is read
+    statically: XLA's CPU backend compiles a gather with a batched index into per-element
+    index arithmetic, and most scenes hold one material or shape of a kind."""
+    if arr.shape[0] == 1:
+        return jnp.broadcast_to(arr[0], jnp.shape(idx) + arr.shape[1:])
+    return arr[idx]
 
 
 def all_hits(scene: Scene, o, d):
@@ -301,18 +334,20 @@ def nearest_hit(scene: Scene, o, d, last_slot, last_inward, *, lights=True, excl
     return Hit(tmin, slot, part[i])
 
 
-def slot_normal(scene: Scene, p, slot, part):
-    """Outward unit normal of shape `slot` at point p on its surface."""
+def slot_normal(scene: Scene, p, slot, part, among=None):
+    """Outward unit normal of shape `slot` at point p on its surface. `among`: the slots
+    `slot` can be (static; default any): only their kinds of shape are computed."""
     lay = layout(scene.structure)
-    kind = lookup(lay.kind, slot, -1)
-    kidx = lookup(lay.kind_index, slot, 0)
+    kinds = set(int(k) for k in (lay.kind if among is None else lay.kind[np.asarray(among, np.int64)]))
+    kind = lookup(lay.kind, slot, -1, among)
+    kidx = lookup(lay.kind_index, slot, 0, among)
+    fns = ((0, lambda i: sphere_normal(p, scene.spheres, i)), (1, lambda i: plane_normal(p, scene.planes, i)),
+           (2, lambda i: cylinder_normal(p, scene.cylinders, i, part)))
     n = jnp.zeros_like(p)
-    if lay.counts[0]:
-        n = jnp.where(kind == 0, sphere_normal(p, scene.spheres, jnp.clip(kidx, 0, lay.counts[0] - 1)), n)
-    if lay.counts[1]:
-        n = jnp.where(kind == 1, plane_normal(p, scene.planes, jnp.clip(kidx, 0, lay.counts[1] - 1)), n)
-    if lay.counts[2]:
-        n = jnp.where(kind == 2, cylinder_normal(p, scene.cylinders, jnp.clip(kidx, 0, lay.counts[2] - 1), part), n)
+    for k, fn in fns:
+        if lay.counts[k] and k in kinds:
+            nk = fn(jnp.clip(kidx, 0, lay.counts[k] - 1))
+            n = nk if among is not None and len(kinds) == 1 else jnp.where(kind == k, nk, n)  # a miss: 0
     return n
 
 
@@ -326,4 +361,4 @@ def inside_media(scene: Scene, p):
     if not parts or lay.n_media == 0:
         return jnp.zeros((lay.n_media,), bool)
     inside = jnp.concatenate(parts)
-    return inside[jnp.asarray(lay.media)]
+    return jnp.stack([inside[int(m)] for m in lay.media])  # static slices, no gather

@@ -42,7 +42,7 @@ import dipole
 
 from . import _media, _staging
 from ._camera import camera_ray
-from ._geometry import dot, inside_media, layout, lookup, nearest_hit, normalize, plane_uv, slot_normal
+from ._geometry import dot, inside_media, layout, lookup, nearest_hit, normalize, plane_uv, row, slot_normal
 from ._lights import n_random_lights, sample_lights, visible
 from ._sampling import cmj, hash3, seed_from_key, stratified, uniform
 from ._scene import Scene
@@ -179,7 +179,7 @@ def interact(scene: Scene, table: _media.MediaTable, st: Path, hit=None) -> Inte
     r_w = jnp.where(is_diel | is_tr, R, 1.0)
     if scene.structure.has("mirror"):
         nm = max(scene.mirror.reflectance.shape[0], 1)
-        rho = scene.mirror.reflectance[jnp.clip(lookup(lay.mindex, s, 0), 0, nm - 1)]
+        rho = row(scene.mirror.reflectance, jnp.clip(lookup(lay.mindex, s, 0), 0, nm - 1))
         r_w = jnp.where(is_mirror, rho, r_w * jnp.ones(3, thr.dtype))
     scatters = is_diel | is_tr | is_mirror
     r_alive = passthrough | (scatters & can_scatter)
@@ -198,7 +198,7 @@ def interact(scene: Scene, table: _media.MediaTable, st: Path, hit=None) -> Inte
         fz = scene.frozen_sampling
         mi = jnp.clip(lookup(lay.mindex, s, 0), 0, fz.ior.shape[0] - 1)
         sg = jax.lax.stop_gradient
-        R_f, _, _ = dipole.fresnel_dielectric(jnp.abs(cos_dn), sg(fz.ior[mi] / n1))
+        R_f, _, _ = dipole.fresnel_dielectric(jnp.abs(cos_dn), sg(row(fz.ior, mi) / n1))
         R_choice = jnp.where(is_tr, R_f, R)
     return Interaction(L, r, tt, jnp.where(is_diel | is_tr, R_choice, 1.0), is_diel | is_tr, ev, is_diff, is_tr)
 
@@ -269,9 +269,9 @@ def diffuse_albedo(scene: Scene, p, slot):
     s = jnp.clip(slot, 0, max(S - 1, 0))
     nd = scene.diffuse.albedo.shape[0]
     mi = jnp.clip(lookup(lay.mindex, s, 0), 0, nd - 1)
-    albedo = scene.diffuse.albedo[mi]
+    albedo = row(scene.diffuse.albedo, mi)
     if any(m.has_checker for m in scene.structure.materials if m.mtype == "diffuse"):
-        size = scene.diffuse.checker_size[mi]
+        size = row(scene.diffuse.checker_size, mi)
         kind = lookup(lay.kind, s, -1)
         kidx = lookup(lay.kind_index, s, 0)
         if lay.counts[1]:
@@ -282,8 +282,8 @@ def diffuse_albedo(scene: Scene, p, slot):
         parity_solid = jnp.sum(jnp.floor(p / size)) % 2
         parity = jnp.where(kind == 1, parity_plane, parity_solid)
         flags = jnp.asarray([m.has_checker for m in scene.structure.materials if m.mtype == "diffuse"])
-        use = flags[mi] & (parity != 0)
-        albedo = jnp.where(use, scene.diffuse.checker_albedo[mi], albedo)
+        use = row(flags, mi) & (parity != 0)
+        albedo = jnp.where(use, row(scene.diffuse.checker_albedo, mi), albedo)
     return albedo
 
 

@@ -69,14 +69,13 @@ import numpy as np
 import dipole
 
 from . import _media, _staging
-from ._geometry import dot, layout, lookup, nearest_hit, safe_sqrt, slot_normal
+from ._geometry import dot, layout, lookup, nearest_hit, row, safe_sqrt, slot_normal
 from ._integrator import Event, Path, _pick, interact
 from ._sampling import onb, uniform, uniform_cone
 from ._scene import Scene, Structure
 
 DIM_WALK = 1 << 20  # walk iteration k uses dimensions DIM_WALK + 6 k + (1..5); a walk's channel DIM_WALK + 6 k0
 DIM_WALK_NEE = 3 << 22  # iteration k's light samples: DIM_WALK_NEE + 2 K k + (0..2K-1), K = n_area_samples
-_NO_PRIORITY = np.iinfo(np.int32).min
 
 
 class WalkStats(NamedTuple):
@@ -172,9 +171,8 @@ def media(scene: Scene) -> Media:
 
 def current(med: Media, table: _media.MediaTable, inside):
     """(row of the medium around the path, whether it is a random-walk medium)."""
-    pr = jnp.where(inside, table.priority, _NO_PRIORITY)
-    i = jnp.argmax(pr)
-    return i, jnp.any(inside) & med.rw[i]
+    i = _media.highest(table, inside)
+    return i, jnp.any(inside) & row(med.rw, i)
 
 
 def _scatter_direction(d, cos_t, u_phi):
@@ -240,13 +238,13 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
     if pl.position.shape[0] + dl.direction.shape[0] == 0 and K == 0:
         return jnp.zeros(3, dt), jnp.asarray(False)
     lay = layout(scene.structure)
-    slot = med.slot[i]
+    slot = row(med.slot, i)
     kind = lookup(lay.kind, slot, -1)
     kidx = lookup(lay.kind_index, slot, 0)
     outside = _media.toggled(inside, i)
     n_out, _ = _media.current(table, outside)
-    eta = med.ior[i] / n_out
-    s_t, g = med.sigma_t[i], med.g[i]
+    eta = row(med.ior, i) / n_out
+    s_t, g = row(med.sigma_t, i), row(med.g, i)
     rw_kinds = {int(lay.kind[s]) for s in np.flatnonzero(random_walk_slots(scene.structure))}
 
     def connect(point_fn_sphere, point_fn_plane, target, width=None, eta=eta):
@@ -291,7 +289,7 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
         else:
             V = jnp.where(visible(scene, conn.p, conn.d_out, conn.dist_out, slot, jnp.asarray(False), -1), 1.0, 0.0)
         ph = dipole.henyey_greenstein(dot(conn.d_in, d), g)
-        f = T * conn.G * _connect.render_scale(med.ior[i] / n_light) * jnp.exp(-s_t * conn.dist_in) * V * ph
+        f = T * conn.G * _connect.render_scale(row(med.ior, i) / n_light) * jnp.exp(-s_t * conn.dist_in) * V * ph
         return jnp.where(conn.valid, f, 0.0)
 
     from ._geometry import inside_media
@@ -299,13 +297,13 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
     L = jnp.zeros(3, dt)
     if pl.position.shape[0] and rw_kinds & {0, 1}:
         n_pl = jax.vmap(lambda y: _media.current(table, inside_media(scene, y))[0])(pl.position)
-        conn = jax.vmap(lambda y, n: connect(_connect.sphere_point, _connect.plane_point, y, eta=med.ior[i] / n))(
+        conn = jax.vmap(lambda y, n: connect(_connect.sphere_point, _connect.plane_point, y, eta=row(med.ior, i) / n))(
             pl.position, n_pl)
         L = L + jnp.sum(pl.intensity * jax.vmap(arriving)(conn, n_pl), axis=0)
     if dl.direction.shape[0] and rw_kinds & {0, 1}:
         n_far, _ = _media.current(table, jnp.zeros_like(inside))  # directional lights: the outside medium
         conn = jax.vmap(lambda w: connect(_connect.sphere_direction, _connect.plane_direction, w,
-                                          eta=med.ior[i] / n_far))(dl.direction)
+                                          eta=row(med.ior, i) / n_far))(dl.direction)
         E = dl.irradiance
         if dl.beam_radius is not None:  # a beam lights the boundary point p only inside it
             from ._lights import beam_mask
@@ -366,7 +364,7 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
     if scene.has_environment:
         # a direction from x by Henyey-Greenstein with the (frozen) mean g, straight to
         # the boundary, refracted out (Fresnel transmittance, 0 past the critical angle)
-        g_s = jnp.mean(med.g_sampling[i])
+        g_s = jnp.mean(row(med.g_sampling, i))
         ue = u[used]
         cos_th = dipole.sample_phase_cosine(0.0, ue[0], jnp.full((3,), g_s, dt))
         d_in = _scatter_direction(d, cos_th, ue[1])
@@ -374,7 +372,7 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
         p = x + jnp.where(own, h.t, 0.0) * d_in
         nrm = slot_normal(scene, p, slot, h.part)
         cos_i = dot(d_in, nrm)
-        n_in = med.ior[i]
+        n_in = row(med.ior, i)
         R, cos_t, _ = dipole.fresnel_dielectric(jnp.abs(cos_i), n_out / n_in)
         w_out = _refract(d_in, -nrm, n_in / n_out, jnp.abs(cos_i), cos_t)
         V = shadow(scene, table, p, w_out, jnp.asarray(jnp.inf, dt), slot, false, outside, -1)
@@ -453,8 +451,8 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
     def body(c):
         st, ev, ws, k, thr_s, ratios, u_ch, pid = c
         i, _ = current(med, table, st.inside)
-        s_s, s_t, g = med.sigma_s[i], med.sigma_t[i], med.g[i]
-        s_sf, s_tf, g_f = med.sigma_s_sampling[i], med.sigma_t_sampling[i], med.g_sampling[i]
+        s_s, s_t, g = row(med.sigma_s, i), row(med.sigma_t, i), row(med.g, i)
+        s_sf, s_tf, g_f = row(med.sigma_s_sampling, i), row(med.sigma_t_sampling, i), row(med.g_sampling, i)
         hit = nearest_hit(scene, st.o, st.d, st.last, st.inward)
         u = uniform(seed, pid, DIM_WALK + 6 * ws.iters.astype(jnp.uint32) + jnp.arange(1, 6, dtype=jnp.uint32), scene.dtype)
         t_s = dipole.sample_free_flight(u_ch, u[0], s_tf)
@@ -509,7 +507,7 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
         # (the first surface on the way: _nee's legs x -> p meet it first) into a medium
         # that is no random walk
         if K:
-            out = ~take_r & it.branch & (hit.slot == med.slot[i]) & ~current(med, table, nxt.inside)[1]
+            out = ~take_r & it.branch & (hit.slot == row(med.slot, i)) & ~current(med, table, nxt.inside)[1]
             nee2 = jnp.where(scatter, armed, ws.nee & out)
         else:
             nee2 = ws.nee

@@ -227,3 +227,50 @@ def test_swapped_priorities_hide_the_inner_sphere():
     ev = trace(scene, ("glass", "milk"), [0.0, 3.0, 70.0], [0.0, 0.0, -1.0])
     assert interfaces(ev) == [("glass", 1.0, GLASS), ("glass", GLASS, 1.0)]
     assert passed(ev) == ["milk", "milk"]
+
+
+# -- the static forms of the per-ray lookups -------------------------------------------------
+
+@pytest.mark.parametrize("prio", [[0], [2, 5, 5, 1], [3, 3, 3], [7, -2, 7, 0, 4]])
+def test_static_priority_order_is_the_argmax(prio):
+    """`current` and `highest` with static priorities (a chain of selects in priority
+    order) give what the argmax over the priorities of the solids the point is inside
+    gives (the traced form), for every inside mask, ties going to the lowest row."""
+    import itertools
+
+    import jax
+
+    M = len(prio)
+    rng = np.random.default_rng(M)
+    ior = jnp.asarray(rng.uniform(1.1, 2.0, M))
+    ext = jnp.asarray(rng.uniform(0.0, 1.0, (M, 3)))
+    static = _media.MediaTable(ior, ext, np.asarray(prio, np.int32))
+    traced = jax.jit(lambda p, m: (_media.current(_media.MediaTable(ior, ext, p), m),
+                                   _media.highest(_media.MediaTable(ior, ext, p), m)))
+    for bits in itertools.product([False, True], repeat=M):
+        m = jnp.asarray(bits)
+        (n_t, e_t), i_t = traced(jnp.asarray(prio, jnp.int32), m)
+        n_s, e_s = _media.current(static, m)
+        i_s = _media.highest(static, m)
+        w = [k for k in range(M) if bits[k]]
+        want = min((k for k in w if prio[k] == max(prio[j] for j in w)), default=0)
+        assert int(i_s) == int(i_t) == want, (bits, int(i_s), int(i_t), want)
+        np.testing.assert_array_equal(np.asarray(n_s), np.asarray(n_t))
+        np.testing.assert_array_equal(np.asarray(e_s), np.asarray(e_t))
+        assert float(n_s) == (float(ior[want]) if any(bits) else 1.0)
+
+
+def test_static_picks_equal_the_gathers():
+    """`pick` (a static slice or a chain of selects over the slots an index can take),
+    `lookup` with `among` and `row` (one row read statically) equal plain indexing."""
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(5, 3)))
+    for among in ([3], [0, 2, 4], None):
+        for i in (among or range(5)):
+            np.testing.assert_array_equal(np.asarray(geo.pick(x, jnp.int32(i), among)), np.asarray(x[i]))
+    table = np.asarray([4, 1, 4, 2, 4], np.int32)
+    for i in range(5):
+        assert int(geo.lookup(table, jnp.int32(i), -1)) == table[i]
+    assert int(geo.lookup(table, jnp.int32(2), -1, among=[0, 2, 4])) == 4  # the same at every candidate
+    one = jnp.asarray([[1.0, 2.0, 3.0]])
+    np.testing.assert_array_equal(np.asarray(geo.row(one, jnp.zeros((4,), jnp.int32))), np.ones((4, 1)) * [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(np.asarray(geo.row(x, jnp.int32(3))), np.asarray(x[3]))
