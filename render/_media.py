@@ -67,7 +67,7 @@ def highest(table: MediaTable, inside):
     if order is None:
         return jnp.argmax(jnp.where(inside, table.priority, _NO_PRIORITY))
     i = jnp.zeros((), jnp.int32)
-    for m in order[1:] if order and order[0] == 0 else order:
+    for m in order:
         i = jnp.where(inside[m], jnp.int32(m), i)
     return i
 
