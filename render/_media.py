@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -47,48 +46,30 @@ def media_table(scene: Scene) -> MediaTable:
     return MediaTable(jnp.stack(iors), jnp.stack(ext), prio)
 
 
-def _static_order(table: MediaTable):
-    """The media solids from the lowest priority to the highest (equal priorities: the
-    higher index first), when the priorities are static, as `media_table` makes them;
-    None when they are traced."""
-    try:
-        prio = np.asarray(table.priority)
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        return None
-    return sorted(range(prio.shape[0]), key=lambda m: (int(prio[m]), -m))
+def _by_priority(table: MediaTable, inside, values, default):
+    """Each of `values` (per-solid arrays) at the highest-priority solid in `inside` (the
+    lowest row among equal priorities), `default` where `inside` is empty: the argmax of
+    the priorities in `inside`, as a chain of selects over the solids in priority order
+    (the priorities are static: `media_table` makes them a numpy array), so that it needs
+    neither an argmax nor a gather, and one medium costs nothing."""
+    prio = np.asarray(table.priority)
+    out = list(default)
+    for m in sorted(range(prio.shape[0]), key=lambda m: (int(prio[m]), -m)):  # the winner last
+        out = [jnp.where(inside[m], v[m], o) for v, o in zip(values, out)]
+    return out
 
 
 def highest(table: MediaTable, inside):
-    """Row of the highest-priority solid in `inside` (the lowest row among equal
-    priorities; 0 where `inside` is empty): `argmax` of the priorities in `inside`. With
-    static priorities it is a chain of selects, the last solid that wins, and a single
-    medium is row 0 without any computation."""
-    order = _static_order(table)
-    if order is None:
-        return jnp.argmax(jnp.where(inside, table.priority, _NO_PRIORITY))
-    i = jnp.zeros((), jnp.int32)
-    for m in order:
-        i = jnp.where(inside[m], jnp.int32(m), i)
-    return i
+    """Row of the highest-priority solid in `inside` (0 where it is empty)."""
+    rows = jnp.arange(table.ior.shape[0], dtype=jnp.int32)
+    return _by_priority(table, inside, (rows,), (jnp.zeros((), jnp.int32),))[0]
 
 
 def current(table: MediaTable, inside):
-    """(index of the medium, extinction (3,)) of the highest-priority solid in `inside`.
-    With static priorities (always, from `media_table`) a chain of selects over the
-    solids in priority order: no argmax, and no gather of the medium's row."""
+    """(index of the medium, extinction (3,)) of the highest-priority solid in `inside`;
+    the outside's (1, 0) where it is empty."""
     dt = table.ior.dtype
-    if table.ior.shape[0] == 0:
-        return jnp.ones((), dt), jnp.zeros((3,), dt)
-    order = _static_order(table)
-    if order is None:
-        pr = jnp.where(inside, table.priority, _NO_PRIORITY)
-        i = jnp.argmax(pr)
-        anyin = jnp.any(inside)
-        return jnp.where(anyin, table.ior[i], 1.0), jnp.where(anyin, table.extinction[i], 0.0)
-    n, e = jnp.ones((), dt), jnp.zeros((3,), dt)
-    for m in order:
-        n = jnp.where(inside[m], table.ior[m], n)
-        e = jnp.where(inside[m], table.extinction[m], e)
+    n, e = _by_priority(table, inside, (table.ior, table.extinction), (jnp.ones((), dt), jnp.zeros((3,), dt)))
     return n, e
 
 
@@ -96,14 +77,14 @@ def is_interface(table: MediaTable, inside, medium):
     """Whether the surface of medium solid `medium` is a true interface given `inside`."""
     if table.ior.shape[0] == 0:
         return jnp.ones((), bool)
-    prio = table.priority
-    if isinstance(prio, np.ndarray) and np.all(prio == prio[0]):
+    prio = np.asarray(table.priority)
+    if np.all(prio == prio[0]):
         return jnp.ones((), bool)  # equal priorities: every surface is an interface
     medium = jnp.asarray(medium, jnp.int32)
     m = jnp.arange(table.ior.shape[0], dtype=jnp.int32)
     others = inside & (m != medium)
-    p_other = jnp.max(jnp.where(others, table.priority, _NO_PRIORITY))
-    own = jnp.asarray(table.priority)[jnp.clip(medium, 0, None)]
+    p_other = jnp.max(jnp.where(others, prio, _NO_PRIORITY))
+    own = jnp.asarray(prio)[jnp.clip(medium, 0, None)]
     return (medium < 0) | (p_other <= own)
 
 

@@ -35,6 +35,7 @@ import contextlib
 import functools
 
 import jax
+import jax.numpy as jnp
 
 ENABLED = True
 """Whether `inlined` takes effect (read at trace time; False traces the nested jits as
@@ -97,15 +98,11 @@ def hold(tree):
     `unheld`, or with `HOLD` False, `tree` itself."""
     if not HOLD or not _TOKENS or _TOKENS[-1] is None:
         return tree
-    import jax.numpy as jnp
-
     return _held(jnp.asarray(_TOKENS[-1]).astype(jnp.uint32), tree)
 
 
 @jax.custom_jvp
 def _held(token, tree):
-    import jax.numpy as jnp
-
     # both branches give the value; the false one through a barrier, since JAX prunes a
     # conditional's outputs that both branches forward unchanged (XLA removes the barrier)
     return jax.lax.cond(token != jnp.uint32(0x9E3779B9), lambda x: x, jax.lax.optimization_barrier, tree)

@@ -233,31 +233,25 @@ def test_swapped_priorities_hide_the_inner_sphere():
 
 @pytest.mark.parametrize("prio", [[0], [2, 5, 5, 1], [3, 3, 3], [7, -2, 7, 0, 4]])
 def test_static_priority_order_is_the_argmax(prio):
-    """`current` and `highest` with static priorities (a chain of selects in priority
-    order) give what the argmax over the priorities of the solids the point is inside
-    gives (the traced form), for every inside mask, ties going to the lowest row."""
+    """`current` and `highest` (a chain of selects over the solids in priority order)
+    give the solid that the argmax over the priorities of the solids the point is inside
+    picks, ties going to the lowest row, for every inside mask; the outside (ior 1, no
+    extinction) where the mask is empty."""
     import itertools
-
-    import jax
 
     M = len(prio)
     rng = np.random.default_rng(M)
-    ior = jnp.asarray(rng.uniform(1.1, 2.0, M))
-    ext = jnp.asarray(rng.uniform(0.0, 1.0, (M, 3)))
-    static = _media.MediaTable(ior, ext, np.asarray(prio, np.int32))
-    traced = jax.jit(lambda p, m: (_media.current(_media.MediaTable(ior, ext, p), m),
-                                   _media.highest(_media.MediaTable(ior, ext, p), m)))
+    ior = rng.uniform(1.1, 2.0, M)
+    ext = rng.uniform(0.0, 1.0, (M, 3))
+    table = _media.MediaTable(jnp.asarray(ior), jnp.asarray(ext), np.asarray(prio, np.int32))
     for bits in itertools.product([False, True], repeat=M):
         m = jnp.asarray(bits)
-        (n_t, e_t), i_t = traced(jnp.asarray(prio, jnp.int32), m)
-        n_s, e_s = _media.current(static, m)
-        i_s = _media.highest(static, m)
         w = [k for k in range(M) if bits[k]]
         want = min((k for k in w if prio[k] == max(prio[j] for j in w)), default=0)
-        assert int(i_s) == int(i_t) == want, (bits, int(i_s), int(i_t), want)
-        np.testing.assert_array_equal(np.asarray(n_s), np.asarray(n_t))
-        np.testing.assert_array_equal(np.asarray(e_s), np.asarray(e_t))
-        assert float(n_s) == (float(ior[want]) if any(bits) else 1.0)
+        n, e = _media.current(table, m)
+        assert int(_media.highest(table, m)) == want, (bits, want)
+        assert float(n) == (ior[want] if w else 1.0), bits
+        np.testing.assert_array_equal(np.asarray(e), ext[want] if w else np.zeros(3))
 
 
 def test_static_picks_equal_the_gathers():
