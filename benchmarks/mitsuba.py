@@ -24,62 +24,23 @@ ours is compiled ahead of time); both backends use every core.
 
 from __future__ import annotations
 
-import glob
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 
 import _common as C  # noqa: E402
+from _mitsuba import in_subprocess as _run_child, start_llvm_variant, usable
 
 SCENE = "glass_sphere"
 dr = mi = None  # drjit and mitsuba, imported in the child process only
-HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-def _import_mitsuba():
-    """The real mitsuba package, not this script (whose folder is first on sys.path)."""
-    saved = list(sys.path)
-    sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != HERE]
-    try:
-        import mitsuba
-    finally:
-        sys.path[:] = saved
-    return mitsuba
-
-
-def find_libllvm() -> str | None:
-    env = os.environ.get("DRJIT_LIBLLVM_PATH")
-    if env:
-        return env
-    cands = []
-    for pat in ("/usr/lib/x86_64-linux-gnu/libLLVM.so.*", "/usr/lib/x86_64-linux-gnu/libLLVM-*.so",
-                "/usr/lib/llvm-*/lib/libLLVM.so*", "/usr/lib/llvm-*/lib/libLLVM-*.so*",
-                "/usr/local/opt/llvm/lib/libLLVM.dylib"):
-        cands += glob.glob(pat)
-
-    def version(p):
-        import re
-
-        m = re.search(r"(?:llvm-|LLVM[.-]so\.|LLVM-)(\d+)", p)
-        return int(m.group(1)) if m else 0
-
-    cands = sorted(set(cands), key=version, reverse=True)
-    return cands[0] if cands else None
 
 
 # -- the Mitsuba side (child process) ---------------------------------------------------------
 def mitsuba_child(spec) -> dict:
-    lib = find_libllvm()
-    if lib:
-        os.environ["DRJIT_LIBLLVM_PATH"] = lib
     global dr, mi  # module globals: @dr.syntax recompiles `sample` without its closure
-    import drjit as dr
-
-    mi = _import_mitsuba()
-    mi.set_variant("llvm_ad_rgb")
+    dr, mi = start_llvm_variant()
     import tomllib
 
     import numpy as np
@@ -207,30 +168,7 @@ def ours_child(spec) -> dict:
 
 
 def in_subprocess(kind, spec):
-    cmd = [sys.executable, os.path.abspath(__file__), "--child", kind, json.dumps(spec)]
-    out = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if out.returncode != 0:
-        raise RuntimeError(f"{kind} failed:\n{out.stderr[-3000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def usable() -> str | None:
-    """None if mitsuba's LLVM variant works here, else the reason it does not."""
-    try:
-        _import_mitsuba()
-    except ImportError:
-        return "mitsuba is not installed (pip install -e '.[validate]' adds it)"
-    lib = find_libllvm()
-    env = dict(os.environ)
-    if lib:
-        env["DRJIT_LIBLLVM_PATH"] = lib
-    code = "import mitsuba as mi; mi.set_variant('llvm_ad_rgb'); import drjit as dr; print(dr.llvm.Float([1, 2]) * 2)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=False, cwd="/")
-    if out.returncode != 0:
-        tail = (out.stderr.strip().splitlines() or ["?"])[-1]
-        return (f"mitsuba's llvm_ad_rgb variant does not start (libLLVM: {lib or 'none found'}; on Debian 12 "
-                f"'apt-get install libllvm19', or set DRJIT_LIBLLVM_PATH): {tail}")
-    return None
+    return _run_child(__file__, kind, spec)
 
 
 def main(argv=None):
