@@ -550,6 +550,15 @@ than 32 there, where 32 and 64 are as fast as each other without it)."""
 TILE_REFILL = 0.5
 """"tiles": the running walks are packed again once no more than this fraction of the
 packed prefix's lanes still runs."""
+TILE_STEPS = 8
+""""tiles": the iterations a tile runs each time it is read from the batch and written
+back (a walk that ends within them idles for the rest): reading and writing the carry
+cost about as much as an iteration of a 32-lane tile, and 8 steps per visit render
+milk_sphere in 0.78x the time of 1 (docs/benchmarks.md "The random walk against
+Mitsuba 3") ..."""
+TILE_STEPS_NEE = 1
+"""... and where the walk's body does next-event estimation (each of its iterations is
+dear, and a lane idle in a tile costs one: not measured there)."""
 POOL_LANES = 64
 """The lanes "pool" compaction iterates at ..."""
 POOL_LANES_NEE = 32
@@ -606,6 +615,11 @@ def tile_width(scene: Scene, n: int) -> int:
     return min(n, TILE_LANES_NEE if body_does_nee(scene) else TILE_LANES)
 
 
+def tile_steps(scene: Scene) -> int:
+    """The iterations of a tile per visit of "tiles" compaction (static)."""
+    return TILE_STEPS_NEE if body_does_nee(scene) else TILE_STEPS
+
+
 def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkStats, seed, pids,
                compaction: str = "auto"):
     """Follow every path of a batch (leading axis R) through the random-walk medium it is
@@ -645,7 +659,7 @@ def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkSta
     if compaction == "pool":
         c = _pool_loop(c, vactive, masked, pool_width(scene, R))
     elif compaction == "tiles":
-        c = _tiled_loop(c, vactive, vbody, tile_width(scene, R))
+        c = _tiled_loop(c, vactive, vbody, tile_width(scene, R), steps=tile_steps(scene))
     else:
         c = _narrowing_loop(c, vactive, masked, compaction_widths(R) if compaction == "narrow" else (R,))
     return vfinish(c)
@@ -681,13 +695,14 @@ def _first_lanes(on, width: int):
     return perm[:width]
 
 
-def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None):
+def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None, steps: int = 1):
     """Iterate the batched walk on the carry batch c (leading axis n) in tiles of `width`
     lanes (the body compiled at that width, in two sweeps: `sweep_into`), with the
-    running walks packed at the front: each sweep steps the tiles of the packed prefix
-    once; when no more than `refill` (`TILE_REFILL` by default) of the prefix's lanes
-    still run, the carry is packed again (running lanes first, a stable partition: O(n),
-    a few times per chunk) and the prefix shrinks to the tiles they fill. Lanes past the prefix have finished,
+    running walks packed at the front: each sweep reads each tile of the packed prefix,
+    steps it `steps` times (its finished lanes masked) and writes it back; when no more
+    than `refill` (`TILE_REFILL` by default) of the prefix's lanes still run, the carry
+    is packed again (running lanes first, a stable partition: O(n), a few times per
+    chunk) and the prefix shrinks to the tiles they fill. Lanes past the prefix have finished,
     and a finished walk never runs again, so each walk gets exactly its own iterations.
     The lanes are put back in their order at the end."""
     refill = TILE_REFILL if refill is None else refill
@@ -718,7 +733,10 @@ def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None):
             lo = j * width
             sub = jax.tree_util.tree_map(lambda x: jax.lax.dynamic_slice_in_dim(x, lo, width), a)
             o_sub = jax.lax.dynamic_slice_in_dim(order, lo, width)
-            new = _select(running(sub, o_sub), vbody(sub), sub)
+            def step(_, x):
+                return _select(running(x, o_sub), vbody(x), x)
+
+            new = step(0, sub) if steps == 1 else _staging.fori_loop(0, steps, step, sub)
             m = m + jnp.sum(running(new, o_sub), dtype=jnp.int32)
             return jax.tree_util.tree_map(lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y, lo, 0), b, new), m
 

@@ -106,16 +106,18 @@ def _toy_walk(n_lanes, seed=0):
     return c0, vactive, vbody, masked
 
 
-@pytest.mark.parametrize("n_lanes, width, refill", [(40, 1, 0.5), (40, 3, 0.5), (40, 8, 0.5), (40, 8, 0.9),
-                                                    (40, 8, 0.0), (64, 16, 0.5), (40, 40, 0.5), (40, 64, 0.5)])
-def test_tiled_loop_gives_every_lane_the_plain_loops_iterations(n_lanes, width, refill):
+@pytest.mark.parametrize("n_lanes, width, refill, steps", [
+    (40, 1, 0.5, 1), (40, 3, 0.5, 1), (40, 8, 0.5, 1), (40, 8, 0.9, 1), (40, 8, 0.0, 1), (64, 16, 0.5, 1),
+    (40, 40, 0.5, 1), (40, 64, 0.5, 1), (40, 8, 0.5, 3), (40, 3, 0.9, 8), (64, 16, 0.0, 4), (40, 8, 0.5, 64)])
+def test_tiled_loop_gives_every_lane_the_plain_loops_iterations(n_lanes, width, refill, steps):
     """The tiled loop at any tile width (one that does not divide the batch: padding
-    lanes; one wider than the batch: the plain loop) and refill fraction (0: packed
-    once; 0.9: packed again after almost every sweep) gives every lane the plain batched
-    loop's result exactly, in the lanes' own order."""
+    lanes; one wider than the batch: the plain loop), refill fraction (0: packed
+    once; 0.9: packed again after almost every sweep) and steps per tile visit (lanes
+    that end within them masked; 64: more than any walk) gives every lane the plain
+    batched loop's result exactly, in the lanes' own order."""
     c0, vactive, vbody, masked = _toy_walk(n_lanes)
     plain = jax.lax.while_loop(lambda c: jnp.any(vactive(c)), masked, c0)
-    tiled = jax.jit(lambda c: rw._tiled_loop(c, vactive, vbody, width, refill))(c0)
+    tiled = jax.jit(lambda c: rw._tiled_loop(c, vactive, vbody, width, refill, steps))(c0)
     for a, b in zip(plain, tiled):
         np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
     np.testing.assert_array_equal(np.asarray(tiled[0]), np.asarray(c0[2]))
