@@ -73,6 +73,7 @@ def seed_from_key(key) -> jnp.ndarray:
 # -- Kensler 2013 -------------------------------------------------------------------------
 def _permute(i, n, p):
     """Kensler's hashed permutation of i in [0, n) with pattern p (listing 3)."""
+    n_static = int(n) if isinstance(n, (int, np.integer)) else None
     i = i.astype(_U32)
     n = jnp.asarray(n, _U32)
     p = p.astype(_U32)
@@ -105,6 +106,10 @@ def _permute(i, n, p):
         i = i ^ (i >> 5)
         return i, i
 
+    if n_static is not None and n_static & (n_static - 1) == 0:
+        # n a power of two: the hash maps [0, n) onto itself, so the first round lands
+        # in range (the cycle-walking below would stop there too)
+        return (body((i, i))[0] + p) % n  # 2^32 a multiple of n: the sum may wrap
     # cycle-walking: each round lands in range with probability > 1/2; 16 fixed rounds
     # keep the loop static, and a final modulo maps any leftover into range.
     def round_(state, _):
@@ -116,7 +121,7 @@ def _permute(i, n, p):
 
     (_, out), _ = _staging.scan(round_, (i, jnp.full_like(i, 0xFFFFFFFF)), None, length=16)
     out = jnp.where(out < n, out, i % n)
-    return (out + p) % n
+    return (out + p % n) % n  # Kensler's (out + p) % n, without the wrap of out + p past 2^32
 
 
 def _randfloat(i, p, dtype):
