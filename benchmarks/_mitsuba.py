@@ -83,3 +83,12 @@ def in_subprocess(script: str, kind: str, spec: dict, env: dict | None = None) -
     if out.returncode != 0:
         raise RuntimeError(f"{kind} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def child_env(devices: int) -> dict:
+    """The environment of a child process of ours on `devices` host devices (XLA_FLAGS
+    set for it alone; no compilation cache: compile times are measured)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    return env

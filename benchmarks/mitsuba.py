@@ -8,6 +8,7 @@ Regenerate (stdout and benchmarks/out/mitsuba.md):
     apt-get install libllvm19             # Debian 12: a libLLVM recent enough for drjit
     python benchmarks/mitsuba.py          # finds libLLVM itself, or set DRJIT_LIBLLVM_PATH
     python benchmarks/mitsuba.py --quick  # 64x48, 3 timed renders
+    python benchmarks/mitsuba.py --old main  # and ours at another revision, in the same run
 
 Without mitsuba (or without a usable libLLVM) it prints why and exits 0.
 
@@ -16,7 +17,8 @@ chains from the camera with a Fresnel-chosen reflection or refraction of weight 
 max_depth = 8 specular events; at the diffuse (checkered) floor, next-event estimation to
 the point light with a shadow ray blocked by every shape, then stop; no environment.
 Mitsuba uses a box pixel filter and its independent sampler; ours its default (CMJ) and,
-for a like-for-like sampler, independent too. The floor is Mitsuba's rectangle scaled to
+for a like-for-like sampler, independent too; ours on one device and on both cores (two
+host devices), Mitsuba on every core. The floor is Mitsuba's rectangle scaled to
 2000 x 2000 units (ours is an infinite plane: they differ only in pixels at the horizon).
 Times are medians after compilation (Mitsuba's first render JIT-compiles its kernels;
 ours is compiled ahead of time); both backends use every core.
@@ -26,12 +28,15 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import statistics
 import sys
+import tempfile
 import time
 
 import _common as C  # noqa: E402
-from _mitsuba import in_subprocess as _run_child, start_llvm_variant, usable
+from _mitsuba import child_env, in_subprocess as _run_child, start_llvm_variant, usable
+from compile_time import tree_of
 
 SCENE = "glass_sphere"
 dr = mi = None  # drjit and mitsuba, imported in the child process only
@@ -152,6 +157,8 @@ def spp_tag(spec):
 
 # -- our side (child process) -----------------------------------------------------------------
 def ours_child(spec) -> dict:
+    if spec.get("tree"):  # another revision's renderer (--old)
+        sys.path.insert(0, spec["tree"])
     import jax.numpy as jnp
     import numpy as np
 
@@ -160,15 +167,16 @@ def ours_child(spec) -> dict:
 
     scene = _bench.load_variant(C.scene_paths([SCENE])[0], width=spec["width"], height=spec["height"],
                                 spp=spec["spp"], sampler=spec["sampler"], dtype=jnp.float32)
-    r = _bench.bench(scene, repeat=spec["repeat"])
-    img = np.asarray(_bench.compile_render(scene)(scene, _bench.pass_key(scene, 1)))
-    path = C.out_path(f"ours_{SCENE}_{spec['width']}x{spec['height']}_{spp_tag(spec)}_{spec['sampler']}.exr")
+    devices = spec.get("devices", 1)
+    r = _bench.bench(scene, repeat=spec["repeat"], devices=devices)
+    img = np.asarray(_bench.compile_render(scene, devices=devices)(scene, _bench.pass_key(scene, 1)))
+    path = C.out_path(f"ours_{SCENE}_{spec['width']}x{spec['height']}_{spp_tag(spec)}_{spec['sampler']}_{devices}dev.exr")
     write_image(path, img)
     return dict(compile_s=r.compile_s, times=r.times, median_s=r.render_s, image=path)
 
 
 def in_subprocess(kind, spec):
-    return _run_child(__file__, kind, spec)
+    return _run_child(__file__, kind, spec, env=child_env(spec.get("devices", 1)))
 
 
 def main(argv=None):
@@ -178,6 +186,8 @@ def main(argv=None):
         return 0
     p = C.parser(__doc__)
     p.add_argument("--rounds", type=int, default=2, help="alternate ours/Mitsuba this many times (default 2)")
+    p.add_argument("--old", default=None, help="also time ours (CMJ) from this git revision or directory, e.g. the "
+                                               "previous main")
     args = p.parse_args(argv)
     why = usable()
     if why:
@@ -192,15 +202,23 @@ def main(argv=None):
     spec = dict(width=W, height=H, spp=16, repeat=rep)
     head = f"# ours vs Mitsuba 3 ({'quick' if args.quick else 'full'} run) on {C.machine_line()}\n"
     print(head, flush=True)
-    runs = {"ours (cmj)": [], "ours (independent)": [], "mitsuba": []}
+    tmp = tempfile.mkdtemp(prefix="mitsuba_")
+    sides = {"ours (cmj)": dict(sampler="cmj"), "ours (independent)": dict(sampler="independent"),
+             "ours (cmj), 2 devices": dict(sampler="cmj", devices=2)}
+    if args.old:
+        old_tree = tree_of(args.old, tmp, "old")
+        sides[f"ours at {args.old} (cmj)"] = dict(sampler="cmj", tree=old_tree)
+        sides[f"ours at {args.old} (cmj), 2 devices"] = dict(sampler="cmj", devices=2, tree=old_tree)
+    sides["mitsuba"] = None
+    runs = {k: [] for k in sides}
     info = {}
     rounds = 1 if args.quick else args.rounds
     for rnd in range(rounds):
-        for label in runs:
-            if label == "mitsuba":
+        for label, side in sides.items():
+            if side is None:
                 r = in_subprocess("mitsuba", spec)
             else:
-                r = in_subprocess("ours", dict(spec, sampler=label.split("(")[1].rstrip(")")))
+                r = in_subprocess("ours", dict(spec, **side))
             runs[label].append(r)
             info[label] = r
             print(f"  round {rnd + 1} {label}: median {r['median_s']:.4f} s of {r['times']}", flush=True)
@@ -219,6 +237,7 @@ def main(argv=None):
             row.append("-")
         rows.append(row)
     tab = C.table(["renderer", "median s (16 spp)", "camera samples/s", "time / Mitsuba", "rel. RMSE vs reference (8x8)"], rows)
+    shutil.rmtree(tmp, ignore_errors=True)
     mi_img = read_image(info["mitsuba"]["image"])
     ours_img = read_image(info["ours (independent)"]["image"])
     k = 8 if W >= 128 else 4
@@ -230,7 +249,11 @@ def main(argv=None):
              tab, "",
              f"ours vs Mitsuba image, {k}x{k} blocks: relative RMSE {100 * agree:.2f} % (both 16 spp: mostly noise)",
              "", f"**time ratio ours / Mitsuba: {med['ours (cmj)'] / m:.2f} (cmj), {med['ours (independent)'] / m:.2f} "
-                 f"(independent)**"]
+                 f"(independent), {med['ours (cmj), 2 devices'] / m:.2f} (cmj, 2 devices)**"]
+    if args.old:
+        lines.append(f"**render time, this tree / {args.old}: {med['ours (cmj)'] / med[f'ours at {args.old} (cmj)']:.2f} "
+                     f"(1 device), {med['ours (cmj), 2 devices'] / med[f'ours at {args.old} (cmj), 2 devices']:.2f} "
+                     f"(2 devices)**")
     text = "\n".join(lines)
     print(text)
     C.write_text("quick_mitsuba.md" if args.quick else "mitsuba.md", text + "\n")

@@ -50,7 +50,7 @@ import tempfile
 import time
 
 import _common as C  # noqa: E402
-from _mitsuba import in_subprocess, start_llvm_variant, usable
+from _mitsuba import child_env, in_subprocess, start_llvm_variant, usable
 from compile_time import tree_of
 
 SCENE = "milk_sphere"
@@ -222,13 +222,6 @@ def ours_child(spec) -> dict:
     write_image(path, img)
     return dict(compile_s=r.compile_s, times=r.times, median_s=r.render_s, image=path, events_per_path=events,
                 chunk_size=scene.settings.chunk_size)
-
-
-def child_env(devices: int) -> dict:
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
-    if devices > 1:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
-    return env
 
 
 def main(argv=None):
