@@ -458,6 +458,13 @@ def _pixels(scene: Scene, seed, pixels, aovs: bool):
 # of 65536 rays, bounded so that a translucent chunk does not need gigabytes (milk_sphere:
 # 1.6 GB at 65536 rays).
 AUTO_CHUNK_QUERIES = {"cpu": 2**11}  # ray queries per chunk the automatic chunk aims at
+AUTO_CHUNK_QUERIES_SPECULAR = {"cpu": 2**13}
+"""... and in scenes without translucent materials (specular chains and diffuse surfaces):
+since correlated multi-jittered sampling at a power of two spp stopped cycle-walking
+(render/_sampling.py `_permute`), glass_sphere renders fastest at 256-1024 rays and 1.44x
+slower at 128 (benchmarks/chunk_size.py, one device; on two, 1.30x Mitsuba's time at 512
+against 1.62x at 128), and glass_of_water and glass are within 1.15x of their best from
+32 to 1024 rays (docs/benchmarks.md "Chunk size")."""
 AUTO_CHUNK_QUERIES_OTHER = 2**23  # on other backends (GPU, TPU): not measured
 AUTO_CHUNK_MIN = 16  # camera rays
 AUTO_CHUNK_MAX = 65536  # camera rays: the fixed default before the automatic one
@@ -511,17 +518,25 @@ def ray_queries_per_ray(scene: Scene) -> int:
     return steps + ray_queries_per_event(scene)
 
 
+def chunk_budget(scene: Scene, backend: str) -> int:
+    """Ray queries per chunk that the automatic chunk size aims at on `backend`:
+    AUTO_CHUNK_QUERIES, or AUTO_CHUNK_QUERIES_SPECULAR where the scene has no translucent
+    material, or AUTO_CHUNK_QUERIES_OTHER on a backend neither lists."""
+    table = AUTO_CHUNK_QUERIES if scene.structure.has("translucent") else AUTO_CHUNK_QUERIES_SPECULAR
+    return table.get(backend, AUTO_CHUNK_QUERIES_OTHER)
+
+
 def auto_chunk_size(scene: Scene, backend: str | None = None) -> int:
     """The chunk size (camera rays per chunk) used where the scene's chunk_size is "auto":
-    the budget of ray queries per chunk (AUTO_CHUNK_QUERIES for `backend`, default
+    the budget of ray queries per chunk (`chunk_budget` for `backend`, default
     `jax.default_backend()`) divided by `ray_queries_per_ray`, rounded down to a power of
     two and clamped to [AUTO_CHUNK_MIN, AUTO_CHUNK_MAX], and in scenes with random-walk
     media at least AUTO_CHUNK_MIN_WALK_WHITTED (Whitted transport, no dipole or
     photon-beam material) or AUTO_CHUNK_MIN_WALK (otherwise). On the CPU: glass_sphere
-    128, glass_of_water 64, every milk scene 16 (4096 with the random walk, 64 with it
-    under path transport); elsewhere: glass_sphere 65536, milk 8192."""
+    512, glass_of_water 256, glass 128, every milk scene 16 (4096 with the random walk, 64
+    with it under path transport); elsewhere: glass_sphere 65536, milk 8192."""
     backend = jax.default_backend() if backend is None else backend
-    budget = AUTO_CHUNK_QUERIES.get(backend, AUTO_CHUNK_QUERIES_OTHER)
+    budget = chunk_budget(scene, backend)
     rays = max(1, budget // max(1, ray_queries_per_ray(scene)))
     least = AUTO_CHUNK_MIN
     if scene.structure.has_model("random_walk"):

@@ -13,7 +13,7 @@ import pytest
 import render
 from render import _bench
 from render._integrator import (AUTO_CHUNK_MAX, AUTO_CHUNK_MIN, AUTO_CHUNK_MIN_WALK, AUTO_CHUNK_MIN_WALK_WHITTED,
-                                AUTO_CHUNK_QUERIES, AUTO_CHUNK_QUERIES_OTHER,
+                                AUTO_CHUNK_QUERIES, AUTO_CHUNK_QUERIES_OTHER, AUTO_CHUNK_QUERIES_SPECULAR,
                                 auto_chunk_size, chunk_layout, chunk_size, ray_queries_per_ray)
 
 HERE = os.path.dirname(__file__)
@@ -63,7 +63,7 @@ def test_auto_is_the_default_and_smaller_for_translucent_scenes():
     assert glass.settings.chunk_size is None and milk.settings.chunk_size is None  # "auto"
     assert auto_chunk_size(milk) < auto_chunk_size(glass)
     # on the CPU (measured, docs/benchmarks.md "Chunk size") and elsewhere (not measured)
-    assert auto_chunk_size(glass, "cpu") == 128 and auto_chunk_size(milk, "cpu") == 16
+    assert auto_chunk_size(glass, "cpu") == 512 and auto_chunk_size(milk, "cpu") == 16
     assert auto_chunk_size(glass, "gpu") == AUTO_CHUNK_MAX and auto_chunk_size(milk, "gpu") == 8192
     assert chunk_size(glass) == auto_chunk_size(glass, jax.default_backend())
 
@@ -75,7 +75,8 @@ def test_auto_bounds_the_ray_queries_of_a_chunk(name, backend):
     c = auto_chunk_size(scene, backend)
     assert AUTO_CHUNK_MIN <= c <= AUTO_CHUNK_MAX and c & (c - 1) == 0  # a power of two
     q = ray_queries_per_ray(scene)
-    budget = AUTO_CHUNK_QUERIES.get(backend, AUTO_CHUNK_QUERIES_OTHER)
+    table = AUTO_CHUNK_QUERIES if scene.structure.has("translucent") else AUTO_CHUNK_QUERIES_SPECULAR
+    budget = table.get(backend, AUTO_CHUNK_QUERIES_OTHER)
     assert c == AUTO_CHUNK_MIN or c * q <= budget
     assert c == AUTO_CHUNK_MAX or 2 * c * q > budget  # the largest such power of two
     if scene.structure.has("translucent") and backend == "cpu":  # measured on the CPU only
