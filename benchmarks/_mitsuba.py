@@ -92,3 +92,57 @@ def child_env(devices: int) -> dict:
     if devices > 1:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     return env
+
+
+def sensor(mi, cam: dict, width: int, height: int, spp: int) -> dict:
+    """Mitsuba's sensor for our [camera] table: perspective, vertical fov, a box pixel
+    filter (a KxK block average is then a render at 1/K resolution), float32 RGB, its
+    independent sampler."""
+    T = mi.ScalarTransform4f
+    return {"type": "perspective", "fov": float(cam["fov"]), "fov_axis": "y",
+            "to_world": T().look_at(origin=cam["eye"], target=cam["look_at"], up=cam["up"]),
+            "film": {"type": "hdrfilm", "width": width, "height": height, "rfilter": {"type": "box"},
+                     "pixel_format": "rgb", "component_format": "float32"},
+            "sampler": {"type": "independent", "sample_count": spp}}
+
+
+def time_renders(dr, mi, scene, spp: int, repeat: int):
+    """(the first render's seconds: Mitsuba JIT-compiles its kernels there; the seconds
+    of `repeat` more, seeds 1, 2, ...; the last image as a numpy array)."""
+    import time
+
+    import numpy as np
+
+    def one(seed):
+        t = time.perf_counter()
+        img = mi.render(scene, spp=spp, seed=seed)
+        dr.eval(img)
+        dr.sync_thread()
+        return time.perf_counter() - t, img
+
+    first, _ = one(0)
+    times, img = [], None
+    for i in range(repeat):
+        t, img = one(1 + i)
+        times.append(t)
+    return first, times, np.array(img, dtype=np.float32)
+
+
+def parse_args(doc: str, argv, script: str, more=None):
+    """The command line of a cross-check: --quick, --rounds (alternate the renderers this
+    many times), --old (also time ours at another revision), and what `more(parser)`
+    adds. None, after saying why, where Mitsuba's LLVM variant does not start here."""
+    import _common as C
+
+    p = C.parser(doc)
+    p.add_argument("--rounds", type=int, default=2, help="alternate the renderers this many times (default 2)")
+    p.add_argument("--old", default=None, help="also time ours from this git revision or directory, e.g. the "
+                                               "previous main, in the same run")
+    if more:
+        more(p)
+    args = p.parse_args(argv)
+    why = usable()
+    if why:
+        print(f"benchmarks/{script}: skipped: {why}")
+        return None
+    return args

@@ -32,10 +32,9 @@ import shutil
 import statistics
 import sys
 import tempfile
-import time
 
 import _common as C  # noqa: E402
-from _mitsuba import child_env, in_subprocess as _run_child, start_llvm_variant, usable
+from _mitsuba import child_env, in_subprocess as _run_child, parse_args, sensor, start_llvm_variant, time_renders
 from compile_time import tree_of
 
 SCENE = "glass_sphere"
@@ -47,8 +46,6 @@ def mitsuba_child(spec) -> dict:
     global dr, mi  # module globals: @dr.syntax recompiles `sample` without its closure
     dr, mi = start_llvm_variant()
     import tomllib
-
-    import numpy as np
 
     with open(C.scene_paths([SCENE])[0], "rb") as f:
         sd = tomllib.load(f)
@@ -117,32 +114,14 @@ def mitsuba_child(spec) -> dict:
     scene = mi.load_dict({
         "type": "scene",
         "integrator": {"type": "whitted_glassmilk"},
-        "sensor": {
-            "type": "perspective", "fov": float(cam["fov"]), "fov_axis": "y",
-            "to_world": T().look_at(origin=cam["eye"], target=cam["look_at"], up=cam["up"]),
-            "film": {"type": "hdrfilm", "width": W, "height": H, "rfilter": {"type": "box"},
-                     "pixel_format": "rgb", "component_format": "float32"},
-            "sampler": {"type": "independent", "sample_count": spec["spp"]},
-        },
+        "sensor": sensor(mi, cam, W, H, spec["spp"]),
         "sphere": {"type": "sphere", "center": sph["center"], "radius": float(sph["radius"]),
                    "bsdf": {"type": "dielectric", "int_ior": float(ior), "ext_ior": 1.0}},
         "floor": {"type": "rectangle", "to_world": T().rotate([1, 0, 0], -90).scale(1000.0),
                   "bsdf": {"type": "diffuse"}},
     })
 
-    def one(seed):
-        t = time.perf_counter()
-        img = mi.render(scene, spp=spec["spp"], seed=seed)
-        dr.eval(img)
-        dr.sync_thread()
-        return time.perf_counter() - t, img
-
-    first, _ = one(0)
-    times, img = [], None
-    for i in range(spec["repeat"]):
-        t, img = one(1 + i)
-        times.append(t)
-    arr = np.array(img, dtype=np.float32)
+    first, times, arr = time_renders(dr, mi, scene, spec["spp"], spec["repeat"])
     path = C.out_path(f"mitsuba_{SCENE}_{W}x{H}_{spp_tag(spec)}.exr")
     from render._image_io import write_image
 
@@ -184,14 +163,8 @@ def main(argv=None):
         kind, spec = sys.argv[2], json.loads(sys.argv[3])
         print(json.dumps(mitsuba_child(spec) if kind == "mitsuba" else ours_child(spec)))
         return 0
-    p = C.parser(__doc__)
-    p.add_argument("--rounds", type=int, default=2, help="alternate ours/Mitsuba this many times (default 2)")
-    p.add_argument("--old", default=None, help="also time ours (CMJ) from this git revision or directory, e.g. the "
-                                               "previous main")
-    args = p.parse_args(argv)
-    why = usable()
-    if why:
-        print(f"benchmarks/mitsuba.py: skipped: {why}")
+    args = parse_args(__doc__, argv, "mitsuba.py")
+    if args is None:
         return 0
     from render._metrics import block_average, relative_rmse
     from render._image_io import read_image

@@ -47,10 +47,9 @@ import shutil
 import statistics
 import sys
 import tempfile
-import time
 
 import _common as C  # noqa: E402
-from _mitsuba import child_env, in_subprocess, start_llvm_variant, usable
+from _mitsuba import child_env, in_subprocess, parse_args, sensor, start_llvm_variant, time_renders
 from compile_time import tree_of
 
 SCENE = "milk_sphere"
@@ -151,7 +150,6 @@ def mitsuba_child(spec) -> dict:
             return L, mi.Bool(True), [events]
 
     mi.register_integrator("walk_glassmilk", lambda props: Walk(props))
-    T = mi.ScalarTransform4f
     integrator = {"walk": {"type": "walk_glassmilk"},
                   "volpathmis": {"type": "volpathmis", "max_depth": -1, "rr_depth": 1 << 30},
                   "volpathmis_rr5": {"type": "volpathmis", "max_depth": -1, "rr_depth": 5}}[spec["integrator"]]
@@ -159,13 +157,7 @@ def mitsuba_child(spec) -> dict:
     scene = mi.load_dict({
         "type": "scene",
         "integrator": integrator,
-        "sensor": {
-            "type": "perspective", "fov": float(cam["fov"]), "fov_axis": "y",
-            "to_world": T().look_at(origin=cam["eye"], target=cam["look_at"], up=cam["up"]),
-            "film": {"type": "hdrfilm", "width": W, "height": H, "rfilter": {"type": "box"},
-                     "pixel_format": "rgb", "component_format": "float32"},
-            "sampler": {"type": "independent", "sample_count": spec["spp"]},
-        },
+        "sensor": sensor(mi, cam, W, H, spec["spp"]),
         "milk": {"type": "sphere", "center": ball["center"], "radius": float(ball["radius"]),
                  "bsdf": {"type": "dielectric", "int_ior": med["ior"], "ext_ior": 1.0},
                  "interior": {"type": "homogeneous", "scale": scale,
@@ -177,19 +169,7 @@ def mitsuba_child(spec) -> dict:
         "sky": {"type": "constant", "radiance": {"type": "rgb", "value": float(env["radiance"])}},
     })
 
-    def one(seed):
-        t = time.perf_counter()
-        img = mi.render(scene, spp=spec["spp"], seed=seed)
-        dr.eval(img)
-        dr.sync_thread()
-        return time.perf_counter() - t, img
-
-    first, _ = one(0)
-    times, img = [], None
-    for i in range(spec["repeat"]):
-        t, img = one(1 + i)
-        times.append(t)
-    arr = np.array(img, dtype=np.float32)
+    first, times, arr = time_renders(dr, mi, scene, spec["spp"], spec["repeat"])
     events = float(np.mean(arr[..., 3], dtype=np.float64)) if arr.shape[-1] > 3 else None
     path = C.out_path(f"mitsuba_{spec['integrator']}_{SCENE}_{W}x{H}_{spec['spp']}spp.exr")
     from render._image_io import write_image
@@ -231,15 +211,12 @@ def main(argv=None):
         kind, spec = sys.argv[2], json.loads(sys.argv[3])
         print(json.dumps(mitsuba_child(spec) if kind == "mitsuba" else ours_child(spec)))
         return 0
-    p = C.parser(__doc__)
-    p.add_argument("--rounds", type=int, default=2, help="alternate the renderers this many times (default 2)")
-    p.add_argument("--spp", type=int, default=4, help="samples per pixel of every renderer (default 4)")
-    p.add_argument("--repeat", type=int, default=3, help="timed renders per renderer and round (default 3)")
-    p.add_argument("--old", default=None, help="also time ours from this git revision or directory (e.g. the previous main)")
-    args = p.parse_args(argv)
-    why = usable()
-    if why:
-        print(f"benchmarks/mitsuba_walk.py: skipped: {why}")
+    def more(p):
+        p.add_argument("--spp", type=int, default=4, help="samples per pixel of every renderer (default 4)")
+        p.add_argument("--repeat", type=int, default=3, help="timed renders per renderer and round (default 3)")
+
+    args = parse_args(__doc__, argv, "mitsuba_walk.py", more)
+    if args is None:
         return 0
     import jax.numpy as jnp
     import numpy as np
