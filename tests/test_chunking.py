@@ -14,7 +14,7 @@ import render
 from render import _bench
 from render._integrator import (AUTO_CHUNK_MAX, AUTO_CHUNK_MIN, AUTO_CHUNK_MIN_WALK, AUTO_CHUNK_MIN_WALK_WHITTED,
                                 AUTO_CHUNK_QUERIES, AUTO_CHUNK_QUERIES_OTHER, AUTO_CHUNK_QUERIES_SPECULAR,
-                                auto_chunk_size, chunk_layout, chunk_size, ray_queries_per_ray)
+                                auto_chunk_size, chunk_budget, chunk_layout, chunk_size, ray_queries_per_ray)
 
 HERE = os.path.dirname(__file__)
 SCENES = os.path.join(HERE, "..", "examples", "scenes")
@@ -64,6 +64,10 @@ def test_auto_is_the_default_and_smaller_for_translucent_scenes():
     assert auto_chunk_size(milk) < auto_chunk_size(glass)
     # on the CPU (measured, docs/benchmarks.md "Chunk size") and elsewhere (not measured)
     assert auto_chunk_size(glass, "cpu") == 512 and auto_chunk_size(milk, "cpu") == 16
+    # the budget: larger where no material is translucent (on the CPU; one elsewhere)
+    assert chunk_budget(glass, "cpu") == AUTO_CHUNK_QUERIES_SPECULAR["cpu"]
+    assert chunk_budget(milk, "cpu") == AUTO_CHUNK_QUERIES["cpu"] < AUTO_CHUNK_QUERIES_SPECULAR["cpu"]
+    assert chunk_budget(glass, "gpu") == chunk_budget(milk, "gpu") == AUTO_CHUNK_QUERIES_OTHER
     assert auto_chunk_size(glass, "gpu") == AUTO_CHUNK_MAX and auto_chunk_size(milk, "gpu") == 8192
     assert chunk_size(glass) == auto_chunk_size(glass, jax.default_backend())
 
@@ -75,8 +79,7 @@ def test_auto_bounds_the_ray_queries_of_a_chunk(name, backend):
     c = auto_chunk_size(scene, backend)
     assert AUTO_CHUNK_MIN <= c <= AUTO_CHUNK_MAX and c & (c - 1) == 0  # a power of two
     q = ray_queries_per_ray(scene)
-    table = AUTO_CHUNK_QUERIES if scene.structure.has("translucent") else AUTO_CHUNK_QUERIES_SPECULAR
-    budget = table.get(backend, AUTO_CHUNK_QUERIES_OTHER)
+    budget = chunk_budget(scene, backend)
     assert c == AUTO_CHUNK_MIN or c * q <= budget
     assert c == AUTO_CHUNK_MAX or 2 * c * q > budget  # the largest such power of two
     if scene.structure.has("translucent") and backend == "cpu":  # measured on the CPU only
