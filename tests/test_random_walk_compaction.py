@@ -38,13 +38,18 @@ def _scene(dtype=jnp.float32):
 
 
 def _each(fn, monkeypatch, methods=("off", "tiles", "pool", "narrow")):
-    """fn() traced with each compaction method (the setting is read when traced: caches
-    cleared so that each is traced again)."""
+    """fn() traced with each compaction method, a name or (name, {setting of
+    render._random_walk: value}) (the settings are read when traced: caches cleared so
+    that each is traced again)."""
     out = []
     for m in methods:
-        monkeypatch.setattr(rw, "COMPACTION", m)
-        jax.clear_caches()
-        out.append(jax.tree_util.tree_map(np.asarray, fn()))
+        name, settings = (m, {}) if isinstance(m, str) else m
+        with monkeypatch.context() as mp:
+            mp.setattr(rw, "COMPACTION", name)
+            for k, v in settings.items():
+                mp.setattr(rw, k, v)
+            jax.clear_caches()
+            out.append(jax.tree_util.tree_map(np.asarray, fn()))
     jax.clear_caches()
     return out
 
@@ -146,7 +151,7 @@ def test_compaction_changes_no_number_nor_derivative(monkeypatch):
     estimates of dozens of scattering events); in float64 the same rounding is below
     1e-12, while one path's numbers mixed up with another's would change a pixel by its
     whole contribution (an eighth of it at 8 spp). Slow: compiles the jvp of the walk
-    four times (minutes on the 2-core machine)."""
+    five times (minutes on the 2-core machine)."""
     scene = _scene(jnp.float64).with_frozen_sampling()
 
     def f(x):
@@ -157,7 +162,10 @@ def test_compaction_changes_no_number_nor_derivative(monkeypatch):
 
     x = jnp.log(jnp.asarray([2.0, 4.0, 8.0, 0.1, 0.2, 0.4], jnp.float64))
     v = jnp.asarray([1.0, -0.5, 0.25, 0.5, 1.0, -1.0], jnp.float64)
-    off, *compacted = _each(lambda: jax.jit(lambda x, v: jax.jvp(f, (x,), (v,)))(x, v), monkeypatch)
+    # the tiles once more at 8 steps per visit (the scene's point light makes its walk's
+    # body estimate lights, where a tile runs one step: TILE_STEPS_NEE)
+    methods = ("off", "tiles", ("tiles", {"TILE_STEPS_NEE": 8}), "pool", "narrow")
+    off, *compacted = _each(lambda: jax.jit(lambda x, v: jax.jvp(f, (x,), (v,)))(x, v), monkeypatch, methods)
     (img0, ev0, it0), (dimg0, _, _) = off
     assert ev0.max() > 4, "the test needs walks long enough to be compacted"
     scale = np.abs(dimg0).max()
