@@ -16,6 +16,7 @@ walks are, and the walk's body alone at several batch widths, every lane running
 from __future__ import annotations
 
 import os
+import re
 import sys
 import time
 
@@ -23,6 +24,34 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _common import SCENES_DIR, machine_line, parser  # noqa: E402
+
+
+def loop_body_ops(hlo: str) -> str:
+    """The separate operations of the largest while loop body in an optimised HLO module
+    (each is a pass over memory, a thunk of XLA's CPU runtime), by opcode; parameters,
+    tuples, constants and bitcasts, which do no work, left out."""
+    comps, cur = {}, None
+    for line in hlo.splitlines():
+        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if m:
+            cur = comps.setdefault(m.group(1), [])
+        elif cur is not None and "=" in line:
+            cur.append(line)
+    bodies = set(re.findall(r"body=%?([\w.\-]+)", hlo))
+    free = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"}
+    counts = []
+    for name in bodies & set(comps):
+        ops = {}
+        for line in comps[name]:
+            m = re.search(r"=\s*[^=]*?\s([a-z][\w\-]*)\(", line)
+            if m and m.group(1) not in free:
+                ops[m.group(1)] = ops.get(m.group(1), 0) + 1
+        counts.append(ops)
+    if not counts:
+        return "no loop body found"
+    ops = max(counts, key=lambda o: sum(o.values()))
+    parts = ", ".join(f"{n} {k}" for k, n in sorted(ops.items(), key=lambda kv: -kv[1]))
+    return f"{sum(ops.values())} operations ({parts})"
 
 
 def main():
@@ -72,6 +101,8 @@ def main():
             return c[0].L.sum() + c[0].thr.sum()
 
         g = jax.jit(f).lower(st, ev, ws, pids).compile()
+        if W == min(widths):
+            print(f"(the loop body's optimised HLO at {W} lanes: {loop_body_ops(g.as_text())})")
         jax.block_until_ready(g(st, ev, ws, pids))
         ts = []
         for _ in range(5):
