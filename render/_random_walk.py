@@ -547,9 +547,13 @@ TILE_LANES = 32
 TILE_LANES_NEE = 16
 """... and where the walk's body does next-event estimation (measured: 1.8-2x faster
 than 32 there, where 32 and 64 are as fast as each other without it)."""
-TILE_REFILL = 0.5
+TILE_REFILL = 0.75
 """"tiles": the running walks are packed again once no more than this fraction of the
-packed prefix's lanes still runs."""
+packed prefix's lanes still runs. Packing moves every lane of the batch once, far less
+than a sweep of the prefix's tiles costs, so packing often pays: on milk_sphere's walks
+the tiles' lanes are busy 0.67 of their iterations at 0.75 against 0.59 at 0.5, and the
+render takes 0.9x the time (`python benchmarks/walk_tiles.py`; docs/benchmarks.md "The
+random walk against Mitsuba 3")."""
 TILE_STEPS = 8
 """"tiles": the iterations a tile runs each time it is read from the batch and written
 back (a walk that ends within them idles for the rest): reading and writing the carry
