@@ -4,6 +4,7 @@ process, alternating.
 
     python benchmarks/walk_tiles.py [--settings 32,8,0.5 32,8,0.75 ...] [--rounds 4]
     python benchmarks/walk_tiles.py --quick     # 96x96, 2 rounds
+    python benchmarks/walk_tiles.py --batches 4096 8192 16384   # and the replay at other batch sizes
 
 A setting is LANES,STEPS,REFILL: `TILE_LANES` (the lanes of a tile), `TILE_STEPS` (the
 iterations a tile runs per visit) and `TILE_REFILL` (the running walks are packed again
@@ -17,7 +18,9 @@ the baseline of the last column.
    (neighbouring pixels standing for a pixel's samples), counts the lane-iterations the
    tiles run and the ones a walk uses: occupancy = used / run. It also counts tile
    visits, repacks, and the share of lane-iterations spent once the prefix is one tile
-   (the chunk's longest walks running on their own).
+   (the chunk's longest walks running on their own). With `--batches`, the same replay
+   of the first setting in batches of those sizes (what a larger chunk would give; no
+   timing).
 2. **Render time.** milk_sphere at 192x192 (`--quick`: 96x96), 4 spp, random walk, one
    device, float32: each setting's render compiled once (its module constants set
    before tracing), then `--rounds` rounds of one render per setting, alternating; the
@@ -79,6 +82,7 @@ def main():
     p = parser(__doc__)
     p.add_argument("--settings", nargs="*", default=["32,8,0.5", "32,8,0.75", "32,8,0.9", "64,8,0.75"])
     p.add_argument("--rounds", type=int, default=4)
+    p.add_argument("--batches", nargs="*", type=int, default=[], help="replay the first setting in batches of these sizes")
     args = p.parse_args()
     settings = []
     for s in args.settings:
@@ -108,13 +112,21 @@ def main():
           f"{lengths.max()}; replayed in batches of {batch} paths (a chunk of the timed render: {ppc} pixels x "
           f"{timed.settings.spp} spp)")
 
-    occ = []
-    for lanes, steps, refill in settings:
+    def replayed(lanes, steps, refill, batch):
         tot = dict(run=0, used=0, visits=0, packs=0, tail=0)
         for lo in range(0, len(lengths), batch):
             for k, v in replay(lengths[lo:lo + batch], lanes, steps, refill).items():
                 tot[k] += v
-        occ.append(tot)
+        return tot
+
+    occ = [replayed(*st, batch) for st in settings]
+    if args.batches:
+        rows = []
+        for b in args.batches:
+            o = replayed(*settings[0], b)
+            rows.append([b, f"{o['used'] / o['run']:.3f}", f"{o['run']:.3g}", o["packs"], f"{o['tail'] / o['run']:.2f}"])
+        print(f"replay of {settings[0]} by batch size (paths per chunk)\n")
+        print(table(["batch", "occupancy", "lane-iterations run", "repacks", "share in the last tile"], rows))
 
     saved = rw.TILE_LANES, rw.TILE_STEPS, rw.TILE_REFILL
     compiled = []
