@@ -701,14 +701,16 @@ def _first_lanes(on, width: int):
 
 def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None, steps: int = 1):
     """Iterate the batched walk on the carry batch c (leading axis n) in tiles of `width`
-    lanes (the body compiled at that width, in two sweeps: `sweep_into`), with the
-    running walks packed at the front: each sweep reads each tile of the packed prefix,
-    steps it `steps` times (its finished lanes masked) and writes it back; when no more
-    than `refill` (`TILE_REFILL` by default) of the prefix's lanes still run, the carry
-    is packed again (running lanes first, a stable partition: O(n), a few times per
-    chunk) and the prefix shrinks to the tiles they fill. Lanes past the prefix have finished,
-    and a finished walk never runs again, so each walk gets exactly its own iterations.
-    The lanes are put back in their order at the end."""
+    lanes (the body compiled once, at that width), with the running walks packed at the
+    front: each sweep (`sweep`) reads each tile of the packed prefix (held: into memory
+    before the tile is written back, so that the batch is updated in place), steps it
+    `steps` times (its finished lanes masked) and writes it back; after every two
+    sweeps (one loop over the same sweep), when no more than `refill` (`TILE_REFILL` by
+    default) of the prefix's lanes still run, the carry is packed again (running lanes
+    first, a stable partition: O(n), a few times per chunk) and the prefix shrinks to
+    the tiles they fill. Lanes past the prefix have finished, and a finished walk never
+    runs again, so each walk gets exactly its own iterations. The lanes are put back in
+    their order at the end."""
     refill = TILE_REFILL if refill is None else refill
     n = jax.tree_util.tree_leaves(c)[0].shape[0]
 
@@ -727,38 +729,33 @@ def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None, step
         m = jnp.sum(on, dtype=jnp.int32)
         return jax.tree_util.tree_map(lambda a: a[perm], c), order[perm], -(-m // width) * width
 
-    def sweep_into(a, b, order, p):
-        """One iteration of every tile of the prefix [0, p), read from a, written into b
-        (two buffers: XLA updates b in place, where one buffer read and written by the
-        tiles is copied whole at every tile). Returns (b, running lanes)."""
+    def sweep(a, order, p):
+        """One visit of every tile of the prefix [0, p) of a, in place. Returns (a,
+        running lanes)."""
 
         def tile(j, s):
-            b, m = s
+            a, m = s
             lo = j * width
-            sub = jax.tree_util.tree_map(lambda x: jax.lax.dynamic_slice_in_dim(x, lo, width), a)
+            sub = _staging.hold(jax.tree_util.tree_map(lambda x: jax.lax.dynamic_slice_in_dim(x, lo, width), a))
             o_sub = jax.lax.dynamic_slice_in_dim(order, lo, width)
+
             def step(_, x):
                 return _select(running(x, o_sub), vbody(x), x)
 
             new = step(0, sub) if steps == 1 else _staging.fori_loop(0, steps, step, sub)
             m = m + jnp.sum(running(new, o_sub), dtype=jnp.int32)
-            return jax.tree_util.tree_map(lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y, lo, 0), b, new), m
+            return jax.tree_util.tree_map(lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y, lo, 0), a, new), m
 
-        return _staging.fori_loop(0, p // width, tile, (b, jnp.asarray(0, jnp.int32)))
+        return _staging.fori_loop(0, p // width, tile, (a, jnp.asarray(0, jnp.int32)))
 
     def sweeps(s):
-        a, b, order, p, _ = s
-        b, m = sweep_into(a, b, order, p)
-        a, m = sweep_into(b, a, order, p)  # where none ran after the first, a copy of b's prefix
-
-        def repack(a, order):
-            a, order, p = pack(a, order)
-            return a, a, order, p
-
-        return (*jax.lax.cond((m <= refill * p) & (p > width), repack, lambda a, o: (a, b, o, p), a, order), m)
+        a, order, p, _ = s
+        a, m = _staging.fori_loop(0, 2, lambda _, am: sweep(am[0], order, p), (a, jnp.asarray(0, jnp.int32)))
+        a, order, p = jax.lax.cond((m <= refill * p) & (p > width), pack, lambda a, o: (a, o, p), a, order)
+        return a, order, p, m
 
     c, order, p = pack(c, jnp.arange(n_pad, dtype=jnp.int32))
-    c, _, order, _, _ = _staging.while_loop(lambda s: s[4] > 0, sweeps, (c, c, order, p, p))
+    c, order, _, _ = _staging.while_loop(lambda s: s[3] > 0, sweeps, (c, order, p, p))
     where = jnp.zeros((n_pad,), jnp.int32).at[order].set(jnp.arange(n_pad, dtype=jnp.int32), unique_indices=True)
     return jax.tree_util.tree_map(lambda a: a[where[:n]], c)
 
