@@ -551,9 +551,9 @@ TILE_REFILL = 0.75
 """"tiles": the running walks are packed again once no more than this fraction of the
 packed prefix's lanes still runs. Packing moves every lane of the batch once, far less
 than a sweep of the prefix's tiles costs, so packing often pays: on milk_sphere's walks
-the tiles' lanes are busy 0.67 of their iterations at 0.75 against 0.59 at 0.5, and the
-render takes 0.9x the time (`python benchmarks/walk_tiles.py`; docs/benchmarks.md "The
-random walk against Mitsuba 3")."""
+the tiles' lanes are busy 0.65 of their iterations at 0.75 against 0.56 at 0.5, and the
+render takes 0.91x the time (`python benchmarks/walk_tiles.py`; docs/benchmarks.md "How
+busy the tiles are: packing more often")."""
 TILE_STEPS = 8
 """"tiles": the iterations a tile runs each time it is read from the batch and written
 back (a walk that ends within them idles for the rest): reading and writing the carry
