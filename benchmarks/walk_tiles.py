@@ -14,7 +14,8 @@ the baseline of the last column.
 1. **Occupancy** (no timing: the same on every machine). milk_sphere with
    `sss_model = "random_walk"` at 192x192, 1 spp, renders the `walk_iterations` AOV (one
    camera path per pixel: one walk's iterations). A replay of `_tiled_loop`'s schedule
-   over those lengths, in batches of as many paths as a chunk of the timed render holds
+   (`render/_random_walk.py` `tile_schedule`, which the tests check against the loop's
+   calls of its body) over those lengths, in batches of as many paths as a chunk of the timed render holds
    (neighbouring pixels standing for a pixel's samples), counts the lane-iterations the
    tiles run and the ones a walk uses: occupancy = used / run. It also counts tile
    visits, repacks, and the share of lane-iterations spent once the prefix is one tile
@@ -40,42 +41,6 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _common import SCENES_DIR, machine_line, parser, table, write_text  # noqa: E402
-
-
-def replay(lengths: np.ndarray, width: int, steps: int, refill: float) -> dict:
-    """`_tiled_loop`'s schedule over one batch of walks of these iteration counts: the
-    prefix of running lanes packed, two sweeps of every tile of it per loop iteration
-    (each visit `steps` iterations of `width` lanes), packed again when no more than
-    `refill` of the prefix runs (and the prefix is more than one tile)."""
-    n = len(lengths)
-    if width >= n:  # the plain batched loop
-        runs = int(lengths.max(initial=0)) * n
-        return dict(run=runs, used=int(lengths.sum()), visits=0, packs=0, tail=0)
-    rem = np.concatenate([lengths, np.zeros(-(-n // width) * width - n, lengths.dtype)])
-
-    def pack(rem):
-        rem = rem[np.argsort(rem == 0, kind="stable")]
-        return rem, -(-int((rem > 0).sum()) // width) * width
-
-    rem, p = pack(rem)
-    out = dict(run=0, used=0, visits=0, packs=1, tail=0)
-    m = p
-    while m > 0:
-        for _ in range(2):
-            for j in range(0, p, width):
-                t = rem[j:j + width]
-                u = np.minimum(t, steps)
-                out["run"] += width * steps
-                out["used"] += int(u.sum())
-                out["visits"] += 1
-                if p == width:
-                    out["tail"] += width * steps
-                rem[j:j + width] = t - u
-        m = int((rem[:p] > 0).sum())
-        if m <= refill * p and p > width:
-            rem, p = pack(rem)
-            out["packs"] += 1
-    return out
 
 
 def main():
@@ -115,7 +80,7 @@ def main():
     def replayed(lanes, steps, refill, batch):
         tot = dict(run=0, used=0, visits=0, packs=0, tail=0)
         for lo in range(0, len(lengths), batch):
-            for k, v in replay(lengths[lo:lo + batch], lanes, steps, refill).items():
+            for k, v in rw.tile_schedule(lengths[lo:lo + batch], lanes, steps, refill).items():
                 tot[k] += v
         return tot
 

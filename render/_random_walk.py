@@ -760,6 +760,45 @@ def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None, step
     return jax.tree_util.tree_map(lambda a: a[where[:n]], c)
 
 
+def tile_schedule(lengths, width: int, steps: int = 1, refill: float | None = None) -> dict:
+    """`_tiled_loop`'s schedule replayed in NumPy for one batch of walks that run
+    `lengths` iterations each (no walk is stepped): the lane-iterations the tiles run
+    ("run": `width` lanes x `steps` per tile visit, or the longest walk's iterations x the
+    batch for a batch no wider than a tile), the ones the walks use ("used"), the tile
+    visits, the packs, and the lane-iterations run once the packed prefix is one tile
+    ("tail"). benchmarks/walk_tiles.py replays the render's own walk lengths with it;
+    `tests/test_random_walk_compaction.py` checks it against the loop's body calls."""
+    lengths = np.asarray(lengths, np.int64)
+    refill = TILE_REFILL if refill is None else refill
+    n = len(lengths)
+    if width >= n:
+        return dict(run=int(lengths.max(initial=0)) * n, used=int(lengths.sum()), visits=0, packs=0, tail=0)
+    rem = np.concatenate([lengths, np.zeros(-(-n // width) * width - n, np.int64)])
+
+    def pack(rem):
+        rem = rem[np.argsort(rem == 0, kind="stable")]
+        return rem, -(-int((rem > 0).sum()) // width) * width
+
+    rem, p = pack(rem)
+    out = dict(run=0, used=0, visits=0, packs=1, tail=0)
+    m = p
+    while m > 0:
+        for _ in range(2):
+            for lo in range(0, p, width):
+                t = rem[lo:lo + width]
+                u = np.minimum(t, steps)
+                out["run"] += width * steps
+                out["used"] += int(u.sum())
+                out["visits"] += 1
+                out["tail"] += width * steps if p == width else 0
+                rem[lo:lo + width] = t - u
+        m = int((rem[:p] > 0).sum())
+        if m <= refill * p and p > width:
+            rem, p = pack(rem)
+            out["packs"] += 1
+    return out
+
+
 def _pool_loop(c, vactive, masked, width: int):
     """One while_loop of `masked` at `width` lanes over the carry batch c (leading axis
     n >= width): every iteration gathers up to `width` running lanes, steps them and

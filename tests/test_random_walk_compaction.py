@@ -128,6 +128,31 @@ def test_tiled_loop_gives_every_lane_the_plain_loops_iterations(n_lanes, width, 
     np.testing.assert_array_equal(np.asarray(tiled[0]), np.asarray(c0[2]))
 
 
+@pytest.mark.parametrize("n_lanes, width, refill, steps", [
+    (40, 8, 0.5, 1), (40, 8, 0.75, 8), (64, 16, 0.9, 4), (40, 3, 0.0, 3), (40, 64, 0.5, 8), (100, 8, 0.75, 2),
+    (16, 4, 0.5, 1)])
+def test_tile_schedule_counts_the_loops_lane_iterations(n_lanes, width, refill, steps):
+    """`tile_schedule` (the NumPy replay benchmarks/walk_tiles.py measures occupancy with)
+    runs as many lane-iterations as the tiled loop calls its body on: a callback in the
+    toy walk's body counts the lanes of every call."""
+    c0, vactive, _, _ = _toy_walk(n_lanes, seed=3)
+    if n_lanes == 16:  # half the lanes end after two sweeps: packed again exactly at the refill fraction
+        c0 = c0[:2] + (jnp.asarray([2, 10] * 8, jnp.int32),) + c0[3:]
+    calls = []
+
+    def vbody(c):
+        jax.debug.callback(lambda x: calls.append(x.shape[0]), c[0])
+        return c[0] + 1, c[1], c[2], c[3]
+
+    jax.block_until_ready(jax.jit(lambda c: rw._tiled_loop(c, vactive, vbody, width, refill, steps))(c0))
+    jax.effects_barrier()
+    sched = rw.tile_schedule(np.asarray(c0[2]), width, steps, refill)
+    assert sum(calls) == sched["run"]
+    assert sched["used"] == int(np.asarray(c0[2]).sum())
+    if width < n_lanes:
+        assert len(calls) == sched["visits"] * steps
+
+
 def test_tiled_loop_with_no_walk_to_run_returns_the_batch_as_it_is():
     c0, vactive, vbody, _ = _toy_walk(40)
     c0 = (c0[0], c0[1], jnp.zeros_like(c0[2]), c0[3])
