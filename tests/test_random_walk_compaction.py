@@ -128,16 +128,18 @@ def test_tiled_loop_gives_every_lane_the_plain_loops_iterations(n_lanes, width, 
     np.testing.assert_array_equal(np.asarray(tiled[0]), np.asarray(c0[2]))
 
 
-@pytest.mark.parametrize("n_lanes, width, refill, steps", [
-    (40, 8, 0.5, 1), (40, 8, 0.75, 8), (64, 16, 0.9, 4), (40, 3, 0.0, 3), (40, 64, 0.5, 8), (100, 8, 0.75, 2),
-    (16, 4, 0.5, 1)])
-def test_tile_schedule_counts_the_loops_lane_iterations(n_lanes, width, refill, steps):
+@pytest.mark.parametrize("n_lanes, width, refill, steps, lengths", [
+    (40, 8, 0.5, 1, None), (40, 8, 0.75, 8, None), (64, 16, 0.9, 4, None), (40, 3, 0.0, 3, None),
+    (40, 64, 0.5, 8, None), (100, 8, 0.75, 2, None),
+    (16, 4, 0.5, 1, [2, 10] * 8)])  # half the lanes end after two sweeps: packed exactly at the refill fraction
+def test_tile_schedule_counts_the_loops_lane_iterations(n_lanes, width, refill, steps, lengths):
     """`tile_schedule` (the NumPy replay benchmarks/walk_tiles.py measures occupancy with)
     runs as many lane-iterations as the tiled loop calls its body on: a callback in the
-    toy walk's body counts the lanes of every call."""
+    toy walk's body counts the lanes of every call (the toy walk's random lengths, or
+    the given ones)."""
     c0, vactive, _, _ = _toy_walk(n_lanes, seed=3)
-    if n_lanes == 16:  # half the lanes end after two sweeps: packed again exactly at the refill fraction
-        c0 = c0[:2] + (jnp.asarray([2, 10] * 8, jnp.int32),) + c0[3:]
+    if lengths is not None:
+        c0 = c0[:2] + (jnp.asarray(lengths, jnp.int32),) + c0[3:]
     calls = []
 
     def vbody(c):
