@@ -7,10 +7,17 @@ walks are, and the walk's body alone at several batch widths, every lane running
    path per pixel, so the `walk_iterations` AOV is one path's count): median, 90th,
    99th percentile and the longest among the paths that walk.
 2. The body: `--iters` iterations of the vmapped walk body (`_walk_fns`, no masking, no
-   compaction) over W paths started inside the sphere, compiled once per width; the
-   median of 5 runs per width, and time = a + b W through the two narrowest widths (a:
-   the cost per iteration whatever the width, b: per lane), which is what a narrow tail
-   of walks pays.
+   compaction) over W paths started inside the sphere, compiled once per width and
+   program, with the render's compiler options; the programs alternate over 9 timed runs
+   and the table gives medians. Three programs per width: "body" (every iteration a
+   scattering or a surface event, what the render ran before `TILE_SPLIT`), "scatter"
+   (`scatter_body` alone: the walks that reach the surface wait there, so after the
+   first few iterations most lanes wait: the cost of a scattering iteration, not of a
+   walk) and "8 scatter + surface" (what a tile visit runs now: `TILE_STEPS`
+   iterations of `scatter_body`, then `surface_body`; its time per scattering step
+   includes an eighth of the surface step). Then time = a + b W for "body" through the
+   two narrowest widths (a: the cost per iteration whatever the width, b: per lane),
+   which is what a narrow tail of walks pays.
 """
 
 from __future__ import annotations
@@ -60,7 +67,7 @@ def main():
     p.add_argument("--iters", type=int, default=64)
     args = p.parse_args()
     if args.quick:
-        args.widths, args.iters = "32,128", 8
+        args.widths, args.iters = "32,128", 16
     import jax
     import jax.numpy as jnp
 
@@ -81,11 +88,13 @@ def main():
 
     table, med = _media.media_table(scene), rw.media(scene)
     M = layout(scene.structure).n_media
-    print("| width (lanes) | ms per iteration | lane-iterations/s |")
-    print("|---|---|---|")
     widths = [int(x) for x in args.widths.split(",")]
-    per = []
-    for W in widths:
+    programs = ("body", "scatter", "8 scatter + surface")
+    steps = rw.TILE_STEPS
+    iters = -(-args.iters // steps) * steps
+    from render._integrator import compiler_options
+
+    def compiled(W, program):
         d = jax.random.normal(jax.random.key(3), (W, 3))
         d = d / jnp.linalg.norm(d, axis=1, keepdims=True)
         st = Path(o=jnp.zeros((W, 3)), d=d, thr=jnp.ones((W, 3)), inside=jnp.ones((W, M), bool),
@@ -95,26 +104,42 @@ def main():
         ws, pids = rw.empty_stats(scene, W), jnp.arange(W, dtype=jnp.uint32)
 
         def f(st, ev, ws, pids):
-            start, _, body, _ = rw._walk_fns(scene, table, med, jnp.uint32(7))
+            start, _, body, _, scatter_body, surface_body = rw._walk_fns(scene, table, med, jnp.uint32(7))
+            vbody, vscatter, vsurface = jax.vmap(body), jax.vmap(scatter_body), jax.vmap(surface_body)
             c = jax.vmap(start)(st, ev, ws, pids)
-            c = jax.lax.fori_loop(0, args.iters, lambda i, c: jax.vmap(body)(c), c)
+            if program == "body":
+                c = jax.lax.fori_loop(0, iters, lambda i, c: vbody(c), c)
+            elif program == "scatter":
+                c = jax.lax.fori_loop(0, iters, lambda i, c: vscatter(c), c)
+            else:
+                visit = lambda i, c: vsurface(jax.lax.fori_loop(0, steps, lambda j, c: vscatter(c), c))  # noqa: E731
+                c = jax.lax.fori_loop(0, iters // steps, visit, c)
             return c[0].L.sum() + c[0].thr.sum()
 
-        g = jax.jit(f).lower(st, ev, ws, pids).compile()
-        if W == min(widths):
+        g = jax.jit(f, compiler_options=compiler_options() or None).lower(st, ev, ws, pids).compile()
+        if W == min(widths) and program == "body":
             print(f"(the loop body's optimised HLO at {W} lanes: {loop_body_ops(g.as_text())})")
-        jax.block_until_ready(g(st, ev, ws, pids))
-        ts = []
-        for _ in range(5):
+        a = (st, ev, ws, pids)
+        jax.block_until_ready(g(*a))
+        return g, a
+
+    runs = {(W, q): compiled(W, q) for W in widths for q in programs}
+    times = {k: [] for k in runs}
+    for _ in range(9):
+        for k, (g, a) in runs.items():
             t0 = time.perf_counter()
-            jax.block_until_ready(g(st, ev, ws, pids))
-            ts.append(time.perf_counter() - t0)
-        t = float(np.median(ts)) / args.iters
-        per.append(t)
-        print(f"| {W} | {t * 1e3:.4f} | {W / t:.3g} |", flush=True)
+            jax.block_until_ready(g(*a))
+            times[k].append((time.perf_counter() - t0) / iters)
+    print(f"| width (lanes) | {' | '.join(f'{q}: us per iteration' for q in programs)} | {' | '.join(f'{q}: ns per lane' for q in programs)} | lane-iterations/s (body) |")
+    print("|---|" + "---|" * (2 * len(programs) + 1))
+    per = []
+    for W in widths:
+        t = [float(np.median(times[(W, q)])) for q in programs]
+        per.append(t[0])
+        print(f"| {W} | {' | '.join(f'{x * 1e6:.2f}' for x in t)} | {' | '.join(f'{x / W * 1e9:.0f}' for x in t)} | {W / t[0]:.3g} |", flush=True)
     (w0, t0), (w1, t1) = sorted(zip(widths, per))[:2]
     b = (t1 - t0) / (w1 - w0)
-    print(f"through widths {w0} and {w1}: {(t0 - b * w0) * 1e6:.2f} us per iteration + {b * 1e6:.3f} us per lane "
+    print(f"body, through widths {w0} and {w1}: {(t0 - b * w0) * 1e6:.2f} us per iteration + {b * 1e6:.3f} us per lane "
           "and iteration")
 
 

@@ -432,10 +432,12 @@ def passes_exclusion(scene: Scene, table, st: Path):
 
 
 def _walk_fns(scene: Scene, table, med: Media, seed):
-    """The walk of one path as (start, active, body, finish): ``c = start(st, ev, ws, pid)``
-    is the loop's carry, `body` one iteration (a scattering event or a surface event),
-    `active(c)` whether the path still walks, ``finish(c)`` the (path, event, stats) it
-    returns. `walk_batch` runs them over a batch of paths, with compaction."""
+    """The walk of one path as (start, active, body, finish, scatter_body, surface_body):
+    ``c = start(st, ev, ws, pid)`` is the loop's carry, `body` one iteration (a scattering
+    event or a surface event), `active(c)` whether the path still walks, ``finish(c)`` the
+    (path, event, stats) it returns; `scatter_body` and `surface_body` are `body` split in
+    its two kinds of event (the tiles' loop runs them apart: `TILE_SPLIT`). `walk_batch`
+    runs them over a batch of paths, with compaction."""
     sg = jax.lax.stop_gradient
     cap = scene.settings.walk_events
     K = n_area_samples(scene)
@@ -447,34 +449,39 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
     def active(c):
         return in_walk(c[0]) & (c[3] < max_iters)
 
-    @_staging.unheld
-    def body(c):
-        st, ev, ws, k, thr_s, ratios, u_ch, pid = c
+    def flight(c):
+        """What both kinds of event read: the medium's row, the nearest surface, the
+        iteration's random numbers and the free flight (`t_s < hit.t`: a scattering
+        event)."""
+        st, ws, u_ch, pid = c[0], c[2], c[6], c[7]
         i, _ = current(med, table, st.inside)
-        s_s, s_t, g = row(med.sigma_s, i), row(med.sigma_t, i), row(med.g, i)
-        s_sf, s_tf, g_f = row(med.sigma_s_sampling, i), row(med.sigma_t_sampling, i), row(med.g_sampling, i)
         hit = nearest_hit(scene, st.o, st.d, st.last, st.inward)
         u = uniform(seed, pid, DIM_WALK + 6 * ws.iters.astype(jnp.uint32) + jnp.arange(1, 6, dtype=jnp.uint32), scene.dtype)
-        t_s = dipole.sample_free_flight(u_ch, u[0], s_tf)
-        scatter = t_s < hit.t
-        # -- scattering inside the medium: flight, then a direction (both with the walk's channel)
-        t_sc = jnp.where(scatter, t_s, 0.0)
-        x = st.o + t_sc * st.d
+        t_s = dipole.sample_free_flight(u_ch, u[0], row(med.sigma_t_sampling, i))
+        return i, hit, u, t_s
+
+    def scattered(c, i, u, t_s):
+        """The carry after a scattering event at distance t_s (flight, then a direction,
+        both with the walk's channel)."""
+        st, ev, ws, k, thr_s, ratios, u_ch, pid, pending = c
+        s_s, s_t, g = row(med.sigma_s, i), row(med.sigma_t, i), row(med.g, i)
+        s_sf, s_tf, g_f = row(med.sigma_s_sampling, i), row(med.sigma_t_sampling, i), row(med.g_sampling, i)
+        x = st.o + t_s * st.d
         cos_t = dipole.sample_phase_cosine(u_ch, u[1], g_f)
         d_new = _scatter_direction(st.d, cos_t, u[2])
-        dens_fl = dipole.channel_densities(t_sc, s_tf, True)
+        dens_fl = dipole.channel_densities(t_s, s_tf, True)
         dens = dens_fl * dipole.henyey_greenstein(cos_t, g_f)
         m_sc, ratios_sc = dipole.balance_step(ratios, dens)
-        f_fl = s_s * jnp.exp(-s_t * t_sc)
+        f_fl = s_s * jnp.exp(-s_t * t_s)
         m_sc = jnp.where(m_sc > 0, m_sc, 1.0)
         w = f_fl * dipole.henyey_greenstein(cos_t, g) / m_sc
-        w_f = dipole.channel_densities(t_sc, s_tf, True) * (s_sf / s_tf) * dipole.henyey_greenstein(cos_t, g_f) / m_sc
+        w_f = dipole.channel_densities(t_s, s_tf, True) * (s_sf / s_tf) * dipole.henyey_greenstein(cos_t, g_f) / m_sc
         q = jnp.clip(jnp.max(thr_s * w_f), 0.0, 1.0)  # Russian roulette survival
         survive = u[3] < q
         q_safe = jnp.where(q > 0, q, 1.0)
         thr_sc = st.thr * w / sg(q_safe)
-        events = ws.events + scatter.astype(jnp.int32)
-        capped = scatter & survive & (events >= cap)
+        events = ws.events + 1
+        capped = survive & (events >= cap)
         # next-event estimation at x: flight weight with the balance over the flight only
         m_fl = jnp.mean(ratios * dens_fl)
         u_nee = None
@@ -485,7 +492,14 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
         sc = st._replace(o=x, d=d_new, thr=thr_sc, last=jnp.asarray(-1, jnp.int32), inward=jnp.asarray(False),
                          alive=survive & ~capped,
                          L=st.L + st.thr * f_fl / jnp.where(m_fl > 0, m_fl, 1.0) * L_nee)
-        # -- the flight reaches the surface: the surface as the camera path meets it
+        ws2 = WalkStats(events, ws.iters + 1, ws.capped + jnp.where(capped, thr_sc, 0.0), armed if K else ws.nee)
+        return sc, ev, ws2, k + 1, thr_s * w_f / q_safe, ratios_sc, u_ch, pid, pending
+
+    def surfaced(c, i, hit, u):
+        """The carry after the flight reached the surface `hit`: the surface as the
+        camera path meets it."""
+        st, ev, ws, k, thr_s, ratios, u_ch, pid, pending = c
+        s_tf = row(med.sigma_t_sampling, i)
         t_hit = jnp.where(jnp.isfinite(hit.t), hit.t, 0.0)
         dens_p = dipole.channel_densities(t_hit, s_tf, False)
         m_p, ratios_p = dipole.balance_step(ratios, dens_p)
@@ -501,27 +515,47 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
         new_ev = it.ev_diffuse | (it.ev_translucent & ~take_r)
         ev_w = jnp.where(it.ev_translucent, it.ev.w * w_t, it.ev.w)
         ev_s = _pick(new_ev, it.ev._replace(w=ev_w), ev)
-
         # the exclusion flag (`exclusion`): set where _nee estimated sphere lights and the
         # environment, kept only through the refraction out of the medium's own boundary
         # (the first surface on the way: _nee's legs x -> p meet it first) into a medium
         # that is no random walk
+        nee2 = ws.nee
         if K:
             out = ~take_r & it.branch & (hit.slot == row(med.slot, i)) & ~current(med, table, nxt.inside)[1]
-            nee2 = jnp.where(scatter, armed, ws.nee & out)
-        else:
-            nee2 = ws.nee
-        st2 = _pick(scatter, sc, nxt)
-        ev2 = _pick(scatter, ev, ev_s)
-        thr_s2 = jnp.where(scatter, thr_s * w_f / q_safe, thr_s * dens_p / m_p)
-        ratios2 = jnp.where(scatter, ratios_sc, ratios_p)
-        ws2 = WalkStats(events, ws.iters + 1, ws.capped + jnp.where(capped, thr_sc, 0.0), nee2)
-        return st2, ev2, ws2, k + 1, thr_s2, ratios2, u_ch, pid
+            nee2 = ws.nee & out
+        ws2 = WalkStats(ws.events, ws.iters + 1, ws.capped, nee2)
+        return nxt, ev_s, ws2, k + 1, thr_s * dens_p / m_p, ratios_p, u_ch, pid, jnp.zeros_like(pending)
+
+    @_staging.unheld
+    def body(c):
+        """One iteration: a scattering event or a surface event."""
+        i, hit, u, t_s = flight(c)
+        scatter = t_s < hit.t
+        return _pick(scatter, scattered(c, i, u, jnp.where(scatter, t_s, 0.0)), surfaced(c, i, hit, u))
+
+    @_staging.unheld
+    def scatter_body(c):
+        """`body` where the iteration scatters; where the flight reaches the surface, the
+        carry as it is, marked pending for `surface_body` (the walk waits there, its
+        iteration and random numbers not yet used)."""
+        i, hit, u, t_s = flight(c)
+        go = (t_s < hit.t) & ~c[8]
+        new = scattered(c, i, u, jnp.where(go, t_s, 0.0))
+        return _pick(go, new, c[:8] + (c[8] | ~go,))
+
+    @_staging.unheld
+    def surface_body(c):
+        """`body` for a walk that `scatter_body` left pending at the surface (the same
+        nearest surface and random numbers); the carry as it is elsewhere."""
+        i, hit, u, _ = flight(c)
+        return _pick(c[8], surfaced(c, i, hit, u), c)
 
     def start(st, ev, ws, pid):
+        """The carry: (path, event, stats, iterations, sampling throughput, channel
+        ratios, the walk's channel, path index, pending at the surface)."""
         one = jnp.ones(3, scene.dtype)
         u_ch = uniform(seed, pid, DIM_WALK + 6 * ws.iters.astype(jnp.uint32), scene.dtype)  # the walk's channel
-        return (st, ev, ws, jnp.asarray(0, jnp.int32), one, one, u_ch, pid)
+        return (st, ev, ws, jnp.asarray(0, jnp.int32), one, one, u_ch, pid, jnp.asarray(False))
 
     def finish(c):
         st, ev, ws = c[:3]
@@ -530,7 +564,7 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
         ws = ws._replace(capped=ws.capped + jnp.where(left, st.thr, 0.0))
         return st._replace(alive=st.alive & ~left), ev, ws
 
-    return start, active, body, finish
+    return start, active, body, finish, scatter_body, surface_body
 
 
 COMPACTION = "auto"
@@ -560,6 +594,14 @@ back (a walk that ends within them idles for the rest): reading and writing the 
 cost about as much as an iteration of a 32-lane tile, and 8 steps per visit render
 milk_sphere in 0.78x the time of 1 (docs/benchmarks.md "The random walk against
 Mitsuba 3") ..."""
+TILE_SPLIT = True
+""""tiles": a tile visit runs `TILE_STEPS` iterations of the walk's scattering events
+(`_walk_fns`'s `scatter_body`), then one of its surface events (`surface_body`) for the
+walks whose flight reached the surface meanwhile, which wait there. A walk meets the
+surface about twice and scatters dozens of times (milk_sphere), and the surface event (a
+whole `interact`) is most of the work of an iteration that may be either: the scattering
+iterations alone cost 0.5-0.6x, and the walks are the same, their numbers bit for bit
+(docs/benchmarks.md "Surface events apart"). False: every iteration either (`body`)."""
 TILE_STEPS_NEE = 1
 """... and where the walk's body does next-event estimation (each of its iterations is
 dear, and a lane idle in a tile costs one: not measured there)."""
@@ -652,7 +694,7 @@ def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkSta
         raise ValueError(f"compaction must be one of {COMPACTIONS}, got {compaction!r}")
     if compaction == "auto":
         compaction = auto_compaction(scene)
-    start, active, body, finish = _walk_fns(scene, table, med, seed)
+    start, active, body, finish, scatter_body, surface_body = _walk_fns(scene, table, med, seed)
     vstart, vactive, vbody, vfinish = (jax.vmap(f) for f in (start, active, body, finish))
 
     def masked(c):
@@ -663,7 +705,11 @@ def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkSta
     if compaction == "pool":
         c = _pool_loop(c, vactive, masked, pool_width(scene, R))
     elif compaction == "tiles":
-        c = _tiled_loop(c, vactive, vbody, tile_width(scene, R), steps=tile_steps(scene))
+        if TILE_SPLIT:
+            c = _tiled_loop(c, vactive, jax.vmap(scatter_body), tile_width(scene, R), steps=tile_steps(scene),
+                            vsurface=jax.vmap(surface_body))
+        else:
+            c = _tiled_loop(c, vactive, vbody, tile_width(scene, R), steps=tile_steps(scene))
     else:
         c = _narrowing_loop(c, vactive, masked, compaction_widths(R) if compaction == "narrow" else (R,))
     return vfinish(c)
@@ -699,7 +745,7 @@ def _first_lanes(on, width: int):
     return perm[:width]
 
 
-def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None, steps: int = 1):
+def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None, steps: int = 1, vsurface=None):
     """Iterate the batched walk on the carry batch c (leading axis n) in tiles of `width`
     lanes (the body compiled once, at that width), with the running walks packed at the
     front: each sweep (`sweep`) reads each tile of the packed prefix (held: into memory
@@ -710,12 +756,18 @@ def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None, step
     first, a stable partition: O(n), a few times per chunk) and the prefix shrinks to
     the tiles they fill. Lanes past the prefix have finished, and a finished walk never
     runs again, so each walk gets exactly its own iterations. The lanes are put back in
-    their order at the end."""
+    their order at the end. With `vsurface`, a visit runs `vsurface` once after the
+    `steps` iterations of `vbody` (the walk's surface events apart from its scattering
+    events: `TILE_SPLIT`), and each iteration of the plain loop is one of the two."""
     refill = TILE_REFILL if refill is None else refill
     n = jax.tree_util.tree_leaves(c)[0].shape[0]
 
     if width >= n:
-        return _staging.while_loop(lambda c: jnp.any(vactive(c)), lambda c: _select(vactive(c), vbody(c), c), c)
+        def one(c):
+            c = _select(vactive(c), vbody(c), c)
+            return c if vsurface is None else _select(vactive(c), vsurface(c), c)
+
+        return _staging.while_loop(lambda c: jnp.any(vactive(c)), one, c)
     n_pad = -(-n // width) * width
     if n_pad > n:  # padding lanes (copies of lane 0) never run: `order` marks them
         c = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.broadcast_to(a[:1], (n_pad - n, *a.shape[1:]))]), c)
@@ -743,6 +795,8 @@ def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None, step
                 return _select(running(x, o_sub), vbody(x), x)
 
             new = step(0, sub) if steps == 1 else _staging.fori_loop(0, steps, step, sub)
+            if vsurface is not None:  # it changes only the walks `vbody` left pending, all running
+                new = vsurface(new)
             m = m + jnp.sum(running(new, o_sub), dtype=jnp.int32)
             return jax.tree_util.tree_map(lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y, lo, 0), a, new), m
 

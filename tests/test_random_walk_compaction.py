@@ -155,6 +155,87 @@ def test_tile_schedule_counts_the_loops_lane_iterations(n_lanes, width, refill, 
         assert len(calls) == sched["visits"] * steps
 
 
+def _toy_split_walk(n_lanes, seed=1):
+    """A toy walk of two kinds of event, as the random walk's (`_walk_fns`): lane i runs
+    n_i iterations; iteration k is a surface event where (7 i + 3 k) % 5 == 0, otherwise a
+    scattering event, and the two mix the value differently (order matters). (carry,
+    active, masked full body, scatter body, surface body): the scatter body leaves a lane
+    whose next event is a surface event as it is, marked pending, and the surface body
+    runs only pending lanes."""
+    n = jnp.asarray(np.random.default_rng(seed).integers(0, 30, n_lanes), jnp.int32)
+    lane = jnp.arange(n_lanes, dtype=jnp.int32)
+    c0 = (jnp.zeros(n_lanes, jnp.int32), jnp.arange(n_lanes, dtype=jnp.float32), n, lane, jnp.zeros(n_lanes, bool))
+
+    def vactive(c):
+        return c[0] < c[2]
+
+    def surface_next(c):
+        return (7 * c[3] + 3 * c[0]) % 5 == 0
+
+    def scattered(c):
+        return c[0] + 1, c[1] * 1.5 + c[0].astype(jnp.float32), c[2], c[3], c[4]
+
+    def surfaced(c):
+        return c[0] + 1, c[1] * 0.5 - 2.0 * c[0].astype(jnp.float32), c[2], c[3], jnp.zeros_like(c[4])
+
+    def pick(on, a, b):
+        return tuple(jnp.where(on, x, y) for x, y in zip(a, b))
+
+    def masked(c):
+        return pick(vactive(c), pick(surface_next(c), surfaced(c), scattered(c)), c)
+
+    def vscatter(c):
+        go = ~surface_next(c) & ~c[4]
+        return pick(go, scattered(c), c[:4] + (c[4] | ~go,))
+
+    def vsurface(c):
+        return pick(c[4], surfaced(c), c)
+
+    return c0, vactive, masked, vscatter, vsurface
+
+
+@pytest.mark.parametrize("n_lanes, width, refill, steps", [
+    (40, 8, 0.75, 8), (40, 3, 0.5, 1), (64, 16, 0.9, 4), (40, 64, 0.5, 8), (40, 8, 0.0, 3)])
+def test_tiled_loop_with_surface_events_apart_gives_the_plain_loops_iterations(n_lanes, width, refill, steps):
+    """`_tiled_loop` with a surface body (`vsurface`: the random walk's surface events,
+    one per tile visit after `steps` scattering steps, where a walk that reached the
+    surface waits): every lane gets the plain loop's result of the full body exactly,
+    its own iterations in their order, at any width, refill and steps."""
+    c0, vactive, masked, vscatter, vsurface = _toy_split_walk(n_lanes)
+    plain = jax.lax.while_loop(lambda c: jnp.any(vactive(c)), masked, c0)
+    n_surface = sum(int(np.sum(((7 * np.arange(n_lanes) + 3 * k) % 5 == 0) & (k < np.asarray(c0[2])))) for k in range(30))
+    assert n_surface > n_lanes // 2, "the toy walks need surface events"
+    tiled = jax.jit(lambda c: rw._tiled_loop(c, vactive, vscatter, width, refill, steps, vsurface=vsurface))(c0)
+    for a, b in zip(plain, tiled):
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
+
+
+def test_tiles_with_surface_events_apart_change_no_number(monkeypatch):
+    """The random walk's tiles with its surface events stepped apart (`TILE_SPLIT`, the
+    default) against the plain batched loop and the tiles with one body: the walks'
+    counters equal exactly and the images to float32 rounding, on the test ball under a
+    sky alone (no light for the walk's body to estimate: "tiles" is what "auto" picks),
+    with 64-ray chunks in tiles of 16 lanes."""
+    d = dict(SCENE, lights=[{"type": "environment", "radiance": 0.3}])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        scene = render.scene_from_dict(d, dtype=jnp.float32)
+    assert rw.auto_compaction(scene) == "tiles" and rw.TILE_SPLIT
+
+    def f():
+        out = render.render(scene, jax.random.key(4), aovs=True)
+        return (sum(out[c] for c in ("specular", "diffuse", "diffusion", "single")),
+                out["walk_events"], out["walk_iterations"])
+
+    methods = ("off", ("tiles", {"TILE_LANES": 16}), ("tiles", {"TILE_LANES": 16, "TILE_SPLIT": False}))
+    (img0, ev0, it0), *tiled = _each(f, monkeypatch, methods)
+    assert ev0.max() > 4 and img0.max() > 0
+    for img1, ev1, it1 in tiled:
+        np.testing.assert_array_equal(ev1, ev0)
+        np.testing.assert_array_equal(it1, it0)
+        np.testing.assert_allclose(img1, img0, rtol=2e-5, atol=1e-7)
+
+
 def test_tiled_loop_with_no_walk_to_run_returns_the_batch_as_it_is():
     c0, vactive, vbody, _ = _toy_walk(40)
     c0 = (c0[0], c0[1], jnp.zeros_like(c0[2]), c0[3])
