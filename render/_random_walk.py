@@ -601,7 +601,9 @@ walks whose flight reached the surface meanwhile, which wait there. A walk meets
 surface about twice and scatters dozens of times (milk_sphere), and the surface event (a
 whole `interact`) is most of the work of an iteration that may be either: the scattering
 iterations alone cost 0.5-0.6x, and the walks are the same, their numbers bit for bit
-(docs/benchmarks.md "Surface events apart"). False: every iteration either (`body`)."""
+(docs/benchmarks.md "Surface events apart"). The narrowing batch ("narrow", path
+transport's) steps them apart the same way: `TILE_STEPS` masked scattering steps, then
+the surface events, per iteration of its loop. False: every iteration either (`body`)."""
 TILE_STEPS_NEE = 1
 """... and where the walk's body does next-event estimation (each of its iterations is
 dear, and a lane idle in a tile costs one: not measured there)."""
@@ -699,6 +701,13 @@ def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkSta
 
     def masked(c):
         return _select(vactive(c), vbody(c), c)
+
+    if TILE_SPLIT and compaction == "narrow":
+        vscatter, vsurface = jax.vmap(scatter_body), jax.vmap(surface_body)
+
+        def masked(c):  # noqa: F811  (`TILE_STEPS` scattering steps, then the surface events)
+            c = _staging.fori_loop(0, TILE_STEPS, lambda _, c: _select(vactive(c), vscatter(c), c), c)
+            return vsurface(c)
 
     c = vstart(st, ev, ws, pids)
     R = pids.shape[0]
