@@ -483,15 +483,18 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
         events = ws.events + 1
         capped = survive & (events >= cap)
         # next-event estimation at x: flight weight with the balance over the flight only
-        m_fl = jnp.mean(ratios * dens_fl)
-        u_nee = None
-        if K:
-            dims = DIM_WALK_NEE + jnp.uint32(2 * K) * ws.iters.astype(jnp.uint32) + jnp.arange(2 * K, dtype=jnp.uint32)
-            u_nee = uniform(seed, pid, dims, scene.dtype).reshape(K, 2)
-        L_nee, armed = _nee(scene, table, med, x, st.d, i, st.inside, u_nee)
+        L, armed = st.L, ws.nee
+        if K or scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0]:
+            m_fl = jnp.mean(ratios * dens_fl)
+            u_nee = None
+            if K:
+                dims = DIM_WALK_NEE + jnp.uint32(2 * K) * ws.iters.astype(jnp.uint32) + jnp.arange(2 * K, dtype=jnp.uint32)
+                u_nee = uniform(seed, pid, dims, scene.dtype).reshape(K, 2)
+            L_nee, armed = _nee(scene, table, med, x, st.d, i, st.inside, u_nee)
+            L = L + st.thr * f_fl / jnp.where(m_fl > 0, m_fl, 1.0) * L_nee
+        # (no light to estimate: the walk gathers light only where it leaves the medium)
         sc = st._replace(o=x, d=d_new, thr=thr_sc, last=jnp.asarray(-1, jnp.int32), inward=jnp.asarray(False),
-                         alive=survive & ~capped,
-                         L=st.L + st.thr * f_fl / jnp.where(m_fl > 0, m_fl, 1.0) * L_nee)
+                         alive=survive & ~capped, L=L)
         ws2 = WalkStats(events, ws.iters + 1, ws.capped + jnp.where(capped, thr_sc, 0.0), armed if K else ws.nee)
         return sc, ev, ws2, k + 1, thr_s * w_f / q_safe, ratios_sc, u_ch, pid, pending
 
