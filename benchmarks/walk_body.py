@@ -10,7 +10,7 @@ walks are, and the walk's body alone at several batch widths, every lane running
    compaction) over W paths started inside the sphere, compiled once per width and
    program, with the render's compiler options; the programs alternate over 9 timed runs
    and the table gives medians. Three programs per width: "body" (every iteration a
-   scattering or a surface event, what the render ran before `TILE_SPLIT`), "scatter"
+   scattering or a surface event, what the render ran before `SPLIT_EVENTS`), "scatter"
    (`scatter_body` alone: the walks that reach the surface wait there, so after the
    first few iterations most lanes wait: the cost of a scattering iteration, not of a
    walk) and "8 scatter + surface" (what a tile visit runs now: `TILE_STEPS`

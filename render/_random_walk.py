@@ -436,8 +436,8 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
     ``c = start(st, ev, ws, pid)`` is the loop's carry, `body` one iteration (a scattering
     event or a surface event), `active(c)` whether the path still walks, ``finish(c)`` the
     (path, event, stats) it returns; `scatter_body` and `surface_body` are `body` split in
-    its two kinds of event (the tiles' loop runs them apart: `TILE_SPLIT`). `walk_batch`
-    runs them over a batch of paths, with compaction."""
+    its two kinds of event (the tiles and the narrowing batch run them apart:
+    `SPLIT_EVENTS`). `walk_batch` runs them over a batch of paths, with compaction."""
     sg = jax.lax.stop_gradient
     cap = scene.settings.walk_events
     K = n_area_samples(scene)
@@ -597,9 +597,13 @@ back (a walk that ends within them idles for the rest): reading and writing the 
 cost about as much as an iteration of a 32-lane tile, and 8 steps per visit render
 milk_sphere in 0.78x the time of 1 (docs/benchmarks.md "The random walk against
 Mitsuba 3") ..."""
-TILE_SPLIT = True
-""""tiles": a tile visit runs `TILE_STEPS` iterations of the walk's scattering events
-(`_walk_fns`'s `scatter_body`), then one of its surface events (`surface_body`) for the
+TILE_STEPS_NEE = 1
+"""... and where the walk's body does next-event estimation (each of its iterations is
+dear, and a lane idle in a tile costs one: not measured there)."""
+SPLIT_EVENTS = True
+""""tiles" and "narrow": the walk's scattering and surface events stepped apart. A tile
+visit runs `TILE_STEPS` iterations of the walk's scattering events (`_walk_fns`'s
+`scatter_body`), then one of its surface events (`surface_body`) for the
 walks whose flight reached the surface meanwhile, which wait there. A walk meets the
 surface about twice and scatters dozens of times (milk_sphere), and the surface event (a
 whole `interact`) is most of the work of an iteration that may be either: the scattering
@@ -607,9 +611,6 @@ iterations alone cost 0.5-0.6x, and the walks are the same, their numbers bit fo
 (docs/benchmarks.md "Surface events apart"). The narrowing batch ("narrow", path
 transport's) steps them apart the same way: `TILE_STEPS` masked scattering steps, then
 the surface events, per iteration of its loop. False: every iteration either (`body`)."""
-TILE_STEPS_NEE = 1
-"""... and where the walk's body does next-event estimation (each of its iterations is
-dear, and a lane idle in a tile costs one: not measured there)."""
 POOL_LANES = 64
 """The lanes "pool" compaction iterates at ..."""
 POOL_LANES_NEE = 32
@@ -702,26 +703,22 @@ def walk_batch(scene: Scene, table, med: Media, st: Path, ev: Event, ws: WalkSta
     start, active, body, finish, scatter_body, surface_body = _walk_fns(scene, table, med, seed)
     vstart, vactive, vbody, vfinish = (jax.vmap(f) for f in (start, active, body, finish))
 
-    def masked(c):
-        return _select(vactive(c), vbody(c), c)
-
-    if TILE_SPLIT and compaction == "narrow":
-        vscatter, vsurface = jax.vmap(scatter_body), jax.vmap(surface_body)
-
-        def masked(c):  # noqa: F811  (`TILE_STEPS` scattering steps, then the surface events)
+    vscatter, vsurface = jax.vmap(scatter_body), jax.vmap(surface_body)
+    if SPLIT_EVENTS and compaction == "narrow":
+        def masked(c):  # `TILE_STEPS` scattering steps, then the surface events
             c = _staging.fori_loop(0, TILE_STEPS, lambda _, c: _select(vactive(c), vscatter(c), c), c)
             return vsurface(c)
+    else:
+        def masked(c):
+            return _select(vactive(c), vbody(c), c)
 
     c = vstart(st, ev, ws, pids)
     R = pids.shape[0]
     if compaction == "pool":
         c = _pool_loop(c, vactive, masked, pool_width(scene, R))
     elif compaction == "tiles":
-        if TILE_SPLIT:
-            c = _tiled_loop(c, vactive, jax.vmap(scatter_body), tile_width(scene, R), steps=tile_steps(scene),
-                            vsurface=jax.vmap(surface_body))
-        else:
-            c = _tiled_loop(c, vactive, vbody, tile_width(scene, R), steps=tile_steps(scene))
+        c = _tiled_loop(c, vactive, vscatter if SPLIT_EVENTS else vbody, tile_width(scene, R), steps=tile_steps(scene),
+                        vsurface=vsurface if SPLIT_EVENTS else None)
     else:
         c = _narrowing_loop(c, vactive, masked, compaction_widths(R) if compaction == "narrow" else (R,))
     return vfinish(c)
@@ -770,14 +767,14 @@ def _tiled_loop(c, vactive, vbody, width: int, refill: float | None = None, step
     runs again, so each walk gets exactly its own iterations. The lanes are put back in
     their order at the end. With `vsurface`, a visit runs `vsurface` once after the
     `steps` iterations of `vbody` (the walk's surface events apart from its scattering
-    events: `TILE_SPLIT`), and each iteration of the plain loop is one of the two."""
+    events: `SPLIT_EVENTS`), and each iteration of the plain loop is one of the two."""
     refill = TILE_REFILL if refill is None else refill
     n = jax.tree_util.tree_leaves(c)[0].shape[0]
 
     if width >= n:
         def one(c):
             c = _select(vactive(c), vbody(c), c)
-            return c if vsurface is None else _select(vactive(c), vsurface(c), c)
+            return c if vsurface is None else vsurface(c)  # it changes only the walks left pending
 
         return _staging.while_loop(lambda c: jnp.any(vactive(c)), one, c)
     n_pad = -(-n // width) * width

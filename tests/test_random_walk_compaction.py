@@ -211,7 +211,7 @@ def test_tiled_loop_with_surface_events_apart_gives_the_plain_loops_iterations(n
 
 
 def test_tiles_with_surface_events_apart_change_no_number(monkeypatch):
-    """The random walk's surface events stepped apart (`TILE_SPLIT`, the default), in the
+    """The random walk's surface events stepped apart (`SPLIT_EVENTS`, the default), in the
     tiles and in the narrowing batch (what "auto" picks under path transport), against
     the plain batched loop and the tiles with one body: the walks' counters equal
     exactly and the images to float32 rounding, on the test ball under a sky alone (no
@@ -221,14 +221,14 @@ def test_tiles_with_surface_events_apart_change_no_number(monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         scene = render.scene_from_dict(d, dtype=jnp.float32)
-    assert rw.auto_compaction(scene) == "tiles" and rw.TILE_SPLIT
+    assert rw.auto_compaction(scene) == "tiles" and rw.SPLIT_EVENTS
 
     def f():
         out = render.render(scene, jax.random.key(4), aovs=True)
         return (sum(out[c] for c in ("specular", "diffuse", "diffusion", "single")),
                 out["walk_events"], out["walk_iterations"])
 
-    methods = ("off", ("tiles", {"TILE_LANES": 16}), ("tiles", {"TILE_LANES": 16, "TILE_SPLIT": False}), "narrow")
+    methods = ("off", ("tiles", {"TILE_LANES": 16}), ("tiles", {"TILE_LANES": 16, "SPLIT_EVENTS": False}), "narrow")
     (img0, ev0, it0), *tiled = _each(f, monkeypatch, methods)
     assert ev0.max() > 4 and img0.max() > 0
     for img1, ev1, it1 in tiled:
