@@ -147,6 +147,15 @@ def n_area_samples(scene: Scene) -> int:
     return scene.sphere_lights.radius.shape[0] + int(scene.has_environment)
 
 
+def has_nee_lights(scene: Scene) -> bool:
+    """Whether a scattering vertex of the walk has any light to estimate (static): a
+    point or directional light, or sphere lights and the environment with `walk_nee`
+    (`n_area_samples`). Where none, the walk's scattering step has no next-event term
+    (`_nee` is not called)."""
+    return bool(scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0]
+                or n_area_samples(scene))
+
+
 def media(scene: Scene) -> Media:
     lay = layout(scene.structure)
     dt = scene.dtype
@@ -235,8 +244,7 @@ def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):
     dt = scene.dtype
     pl, dl = scene.point_lights, scene.directional_lights
     K = n_area_samples(scene)
-    if pl.position.shape[0] + dl.direction.shape[0] == 0 and K == 0:
-        return jnp.zeros(3, dt), jnp.asarray(False)
+    assert has_nee_lights(scene), "_nee is called only where the walk has a light to estimate"
     lay = layout(scene.structure)
     slot = row(med.slot, i)
     kind = lookup(lay.kind, slot, -1)
@@ -470,12 +478,13 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
         cos_t = dipole.sample_phase_cosine(u_ch, u[1], g_f)
         d_new = _scatter_direction(st.d, cos_t, u[2])
         dens_fl = dipole.channel_densities(t_s, s_tf, True)
-        dens = dens_fl * dipole.henyey_greenstein(cos_t, g_f)
+        p_f = dipole.henyey_greenstein(cos_t, g_f)
+        dens = dens_fl * p_f
         m_sc, ratios_sc = dipole.balance_step(ratios, dens)
         f_fl = s_s * jnp.exp(-s_t * t_s)
         m_sc = jnp.where(m_sc > 0, m_sc, 1.0)
         w = f_fl * dipole.henyey_greenstein(cos_t, g) / m_sc
-        w_f = dipole.channel_densities(t_s, s_tf, True) * (s_sf / s_tf) * dipole.henyey_greenstein(cos_t, g_f) / m_sc
+        w_f = dens_fl * (s_sf / s_tf) * p_f / m_sc
         q = jnp.clip(jnp.max(thr_s * w_f), 0.0, 1.0)  # Russian roulette survival
         survive = u[3] < q
         q_safe = jnp.where(q > 0, q, 1.0)
@@ -484,7 +493,7 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
         capped = survive & (events >= cap)
         # next-event estimation at x: flight weight with the balance over the flight only
         L, armed = st.L, ws.nee
-        if K or scene.point_lights.position.shape[0] + scene.directional_lights.direction.shape[0]:
+        if has_nee_lights(scene):  # otherwise the walk gathers light only where it leaves the medium
             m_fl = jnp.mean(ratios * dens_fl)
             u_nee = None
             if K:
@@ -492,7 +501,6 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
                 u_nee = uniform(seed, pid, dims, scene.dtype).reshape(K, 2)
             L_nee, armed = _nee(scene, table, med, x, st.d, i, st.inside, u_nee)
             L = L + st.thr * f_fl / jnp.where(m_fl > 0, m_fl, 1.0) * L_nee
-        # (no light to estimate: the walk gathers light only where it leaves the medium)
         sc = st._replace(o=x, d=d_new, thr=thr_sc, last=jnp.asarray(-1, jnp.int32), inward=jnp.asarray(False),
                          alive=survive & ~capped, L=L)
         ws2 = WalkStats(events, ws.iters + 1, ws.capped + jnp.where(capped, thr_sc, 0.0), armed if K else ws.nee)
@@ -542,6 +550,8 @@ def _walk_fns(scene: Scene, table, med: Media, seed):
         carry as it is, marked pending for `surface_body` (the walk waits there, its
         iteration and random numbers not yet used)."""
         i, hit, u, t_s = flight(c)
+        # a pending walk's flight is the same again (same carry, same random numbers), so
+        # ~c[8] only makes explicit that it stays pending until `surface_body`
         go = (t_s < hit.t) & ~c[8]
         new = scattered(c, i, u, jnp.where(go, t_s, 0.0))
         return _pick(go, new, c[:8] + (c[8] | ~go,))

@@ -216,7 +216,10 @@ def test_tiles_with_surface_events_apart_change_no_number(monkeypatch):
     the plain batched loop and the tiles with one body: the walks' counters equal
     exactly and the images to float32 rounding, on the test ball under a sky alone (no
     light for the walk's body to estimate: "tiles" is what "auto" picks), with 64-ray
-    chunks in tiles of 16 lanes."""
+    chunks in tiles of 16 lanes. The programs are fused differently, so float32
+    rounding is allowed for (2e-5: ~170 ulp; here they were equal bit for bit), while
+    one path's numbers mixed up with another's would move a pixel by its whole share, an
+    eighth of it at 8 spp."""
     d = dict(SCENE, lights=[{"type": "environment", "radiance": 0.3}])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
