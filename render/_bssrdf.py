@@ -45,7 +45,7 @@ import dipole
 from . import _media, _staging
 from ._geometry import all_hits, dot, inside_media, layout, lookup, normalize, pick, row, slot_normal
 from ._lights import beam_mask, n_random_lights, sample_lights, snell_cos, transmittance_to_light
-from ._sampling import onb, uniform
+from ._sampling import onb, uniform, unit_circle
 from ._scene import Scene
 
 DIM_BSSRDF = 2048
@@ -151,8 +151,8 @@ def beam_point(scene: Scene, slot, k, u):
     R = jnp.where(jnp.isfinite(dl.beam_radius[k]), dl.beam_radius[k], 0.0)
     e1, e2 = onb(d)
     rho = R * jnp.sqrt(u[0])
-    phi = 2 * jnp.pi * u[1]
-    q = dl.beam_origin[k] + rho * (jnp.cos(phi) * e1 + jnp.sin(phi) * e2)
+    cp, sp = unit_circle(u[1])
+    q = dl.beam_origin[k] + rho * (cp * e1 + sp * e2)
     t0, t1, p0, p1 = all_hits(scene, q, d)
     t0, t1, p0, p1 = (pick(a, slot, _slots(scene)) for a in (t0, t1, p0, p1))
     ok0 = jnp.isfinite(t0)
@@ -206,8 +206,8 @@ def _probe(scene: Scene, x_o, n_o, slot, u, sampler: RadiusSampler, mm):
     r = sampler.sample(u[2], u[3])[ch]  # mm
     r_max = sampler.r_max[ch]
     h = jnp.sqrt(jnp.maximum(r_max * r_max - r * r, 0)) / mm  # scene units
-    phi = 2 * jnp.pi * u[4]
-    start = x_o + (r / mm) * (jnp.cos(phi) * vx + jnp.sin(phi) * vy) - h * vz
+    cp, sp = unit_circle(u[4])
+    start = x_o + (r / mm) * (cp * vx + sp * vy) - h * vz
     # each read by many fusions below: computed once (`_staging.hold`)
     start, vz, vx, vy, h, r, r_max = _staging.hold((start, vz, vx, vy, h, r, r_max))
     t0, t1, p0, p1 = all_hits(scene, start, vz)

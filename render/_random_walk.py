@@ -71,7 +71,7 @@ import dipole
 from . import _media, _staging
 from ._geometry import dot, layout, lookup, nearest_hit, row, safe_sqrt, slot_normal
 from ._integrator import Event, Path, _pick, interact
-from ._sampling import onb, uniform, uniform_cone
+from ._sampling import onb, uniform, uniform_cone, unit_circle
 from ._scene import Scene, Structure
 
 DIM_WALK = 1 << 20  # walk iteration k uses dimensions DIM_WALK + 6 k + (1..5); a walk's channel DIM_WALK + 6 k0
@@ -187,8 +187,8 @@ def current(med: Media, table: _media.MediaTable, inside):
 def _scatter_direction(d, cos_t, u_phi):
     s, t = onb(d)
     sin_t = safe_sqrt(1 - cos_t * cos_t)
-    phi = 2 * jnp.pi * u_phi
-    return sin_t * jnp.cos(phi) * s + sin_t * jnp.sin(phi) * t + cos_t * d
+    cp, sp = unit_circle(u_phi)
+    return sin_t * cp * s + sin_t * sp * t + cos_t * d
 
 
 def _nee(scene: Scene, table, med: Media, x, d, i, inside, u=None):

@@ -171,21 +171,47 @@ def onb(n):
     return s, t
 
 
+def unit_circle(u):
+    """(cos 2 pi u, sin 2 pi u) for u in [0, 1]: the azimuth of every sampled direction.
+
+    In float32, polynomials that XLA's CPU backend vectorises with the code around them:
+    its `cos` and `sin` are a call of libm's scalar `sincosf` per element, which took 12 %
+    of the random walk's scattering step (`perf`; docs/benchmarks.md "Sines and cosines
+    of the azimuth"). The quadrant comes from 4u exactly (a product by 4 and an integer
+    subtracted: no rounding), the angle left is in [-pi/4, pi/4], and Cephes' minimax
+    polynomials of `sinf` and `cosf` there are within 1.2e-7 of the exact values. In
+    float64, `jnp.cos` and `jnp.sin`."""
+    u = jnp.asarray(u)
+    if u.dtype == jnp.float64:
+        phi = 2 * jnp.pi * u
+        return jnp.cos(phi), jnp.sin(phi)
+    v = 4 * u
+    k = jnp.round(v)
+    x = (v - k) * np.float32(np.pi / 2)
+    x2 = x * x
+    s = x + x * x2 * (-1.6666654611e-1 + x2 * (8.3321608736e-3 + x2 * -1.9515295891e-4))
+    c = 1 - 0.5 * x2 + x2 * x2 * (4.166664568298827e-2 + x2 * (-1.388731625493765e-3 + x2 * 2.443315711809948e-5))
+    q = k.astype(jnp.int32) & 3  # phi = q pi / 2 + x
+    cos = jnp.where(q == 0, c, jnp.where(q == 1, -s, jnp.where(q == 2, -c, s)))
+    sin = jnp.where(q == 0, s, jnp.where(q == 1, c, jnp.where(q == 2, -s, -c)))
+    return cos, sin
+
+
 def cosine_hemisphere(u1, u2, n):
     """Cosine-weighted direction about n; pdf = cos / pi."""
     r = jnp.sqrt(u1)
-    phi = 2 * jnp.pi * u2
+    cp, sp = unit_circle(u2)
     z = jnp.sqrt(jnp.maximum(1 - u1, 0))
     s, t = onb(n)
-    return (r * jnp.cos(phi))[..., None] * s + (r * jnp.sin(phi))[..., None] * t + z[..., None] * n
+    return (r * cp)[..., None] * s + (r * sp)[..., None] * t + z[..., None] * n
 
 
 def uniform_sphere(u1, u2):
     """Uniform direction on the sphere; pdf = 1 / (4 pi)."""
     z = 1 - 2 * u1
     r = jnp.sqrt(jnp.maximum(1 - z * z, 0))
-    phi = 2 * jnp.pi * u2
-    return jnp.stack([r * jnp.cos(phi), r * jnp.sin(phi), z], axis=-1)
+    cp, sp = unit_circle(u2)
+    return jnp.stack([r * cp, r * sp, z], axis=-1)
 
 
 def uniform_cone(u1, u2, axis, cos_max):
@@ -193,6 +219,6 @@ def uniform_cone(u1, u2, axis, cos_max):
     pdf = 1 / (2 pi (1 - cos_max))."""
     cos_t = 1 - u1 * (1 - cos_max)
     sin_t = jnp.sqrt(jnp.maximum(1 - cos_t * cos_t, 0))
-    phi = 2 * jnp.pi * u2
+    cp, sp = unit_circle(u2)
     s, t = onb(axis)
-    return (sin_t * jnp.cos(phi))[..., None] * s + (sin_t * jnp.sin(phi))[..., None] * t + cos_t[..., None] * axis
+    return (sin_t * cp)[..., None] * s + (sin_t * sp)[..., None] * t + cos_t[..., None] * axis

@@ -1,7 +1,9 @@
 """Kensler's correlated multi-jittered sampling (render/_sampling.py): the hashed
 permutation is a permutation of [0, n) for every n and pattern, and where n is a static
-power of two its single round equals the cycle-walking loop that a traced n runs."""
+power of two its single round equals the cycle-walking loop that a traced n runs; the
+azimuths' cosine and sine."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -42,3 +44,27 @@ def test_cmj_points_are_stratified_in_both_axes():
         assert sorted(cells.tolist()) == list(range(16))
         assert sorted(np.floor(x * 16).astype(int).tolist()) == list(range(16))
         assert sorted(np.floor(y * 16).astype(int).tolist()) == list(range(16))
+
+
+def test_unit_circle_is_cos_and_sin_of_two_pi_u():
+    """The sampled azimuths' (cos 2 pi u, sin 2 pi u) in float32 are polynomials after an
+    exact quadrant reduction (`unit_circle`): within 1.2e-7 of the exact values over
+    [0, 1] (the quadrant boundaries, both ends and the largest float below 1 included),
+    nearer than float32's own cos(2 pi u) (whose 2 pi u is rounded), and of unit length
+    to 2e-7. In float64 they are jnp.cos and jnp.sin."""
+    from render._sampling import unit_circle
+
+    u = np.concatenate([np.linspace(0, 1, 400_001, dtype=np.float32), np.arange(9, dtype=np.float32) / 8,
+                        [np.nextafter(np.float32(1), np.float32(0)), np.float32(1e-8)]])
+    c, s = jax.jit(unit_circle)(jnp.asarray(u))
+    assert c.dtype == s.dtype == jnp.float32
+    phi = 2 * np.pi * u.astype(np.float64)
+    c, s = np.asarray(c, np.float64), np.asarray(s, np.float64)
+    assert np.abs(c - np.cos(phi)).max() < 1.2e-7
+    assert np.abs(s - np.sin(phi)).max() < 1.2e-7
+    assert np.abs(c * c + s * s - 1).max() < 2e-7
+    with jax.enable_x64(True):
+        u64 = jnp.asarray(u, jnp.float64)
+        c64, s64 = unit_circle(u64)
+        np.testing.assert_array_equal(np.asarray(c64), np.cos(2 * np.pi * np.asarray(u64)))
+        np.testing.assert_array_equal(np.asarray(s64), np.sin(2 * np.pi * np.asarray(u64)))

@@ -13,7 +13,7 @@ import dipole
 import render
 from render import _bssrdf
 from render._geometry import all_hits, dot, slot_normal
-from render._sampling import onb
+from render._sampling import onb, unit_circle
 
 HERE = os.path.dirname(__file__)
 SCENES = os.path.join(HERE, "..", "examples", "scenes")
@@ -71,8 +71,8 @@ def _per_axis_probe(scene, x_o, n_o, slot, u, sampler, mm):
     r = sampler.sample(u[2], u[3])[ch]
     r_max = sampler.r_max[ch]
     h = jnp.sqrt(jnp.maximum(r_max * r_max - r * r, 0)) / mm
-    phi = 2 * jnp.pi * u[4]
-    start = x_o + (r / mm) * (jnp.cos(phi) * vx + jnp.sin(phi) * vy) - h * vz
+    cp, sp = unit_circle(u[4])  # the azimuth as `_probe` takes it
+    start = x_o + (r / mm) * (cp * vx + sp * vy) - h * vz
     t0, t1, p0, p1 = all_hits(scene, start, vz)
     t0, t1, p0, p1 = t0[slot], t1[slot], p0[slot], p1[slot]
     ok0 = (t0 >= 0) & (t0 <= 2 * h)
