@@ -576,13 +576,25 @@ def _progress(i, n):
 
 TRACES = 0  # how many times `_render` was traced (tests assert no recompilation)
 
-COMPILER_OPTIONS = {"cpu": {"xla_cpu_use_fusion_emitters": False}}
-"""XLA options of the render program, per backend. On the CPU, XLA's older elemental
-fusion emitters instead of its MLIR fusion emitters: the same image (within float32
-rounding; bit for bit in the benchmark's runs), XLA's
-compile CPU time 0.57x on milk_sphere, the same render time (docs/benchmarks.md "Compile time",
-`python benchmarks/compile_time.py`). A program that calls `render` inside its own
-`jax.jit` compiles with that jit's options: pass `compiler_options()` to it."""
+COMPILER_OPTIONS = {"cpu": {
+    "xla_cpu_use_fusion_emitters": False,
+    "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION",
+}}
+"""XLA options of the render program, per backend. On the CPU:
+
+* XLA's older elemental fusion emitters instead of its MLIR fusion emitters: the same
+  image (within float32 rounding; bit for bit in the benchmark's runs), XLA's compile CPU
+  time 0.57x on milk_sphere, the same render time (docs/benchmarks.md "Compile time",
+  `python benchmarks/compile_time.py`);
+* XLA's default YNNPACK library calls for dots and convolutions, but not for reductions
+  (`-reduce` of the default list): XLA hands the shading's sums over 3-vectors and samples
+  to YNNPACK kernels otherwise, a library call and a thread-pool dispatch each; without
+  them the translucent scenes render in 0.64-0.73x the time, images within float32
+  rounding (docs/benchmarks.md "Reductions without YNNPACK", `python
+  benchmarks/xla_options.py`).
+
+A program that calls `render` inside its own `jax.jit` compiles with that jit's options:
+pass `compiler_options()` to it."""
 
 
 def compiler_options(backend: str | None = None) -> dict:
@@ -610,7 +622,7 @@ def _render(scene: Scene, key, progress: bool, aovs: bool, n_devices: int):
         plain = _JITS.setdefault(None, eqx.filter_jit(_render_program))
         if "top-level" in str(e):  # inside a transformation that holds no tracer of ours
             return plain(scene, key, progress, aovs, n_devices)
-        if "No such compile option" not in str(e):
+        if "No such compile option" not in str(e) and "not a valid enum value" not in str(e):
             raise
         COMPILER_OPTIONS.pop(backend, None)  # an XLA without these options: compile without them
         _JITS[backend] = plain

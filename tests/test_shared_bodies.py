@@ -142,32 +142,38 @@ def test_milk_sphere_image_equals_the_earlier_probe_image(monkeypatch):
     np.testing.assert_allclose(new, old, rtol=1e-5, atol=1e-6 * new.max())
 
 
-def _image_with_fusion_emitters(scene, key, on: bool):
+def _image_with_options(scene, key, options: dict):
     import equinox as eqx
 
     fn = eqx.filter_jit(lambda sc, k: render.render(sc, k, devices=1))
-    return np.asarray(fn.lower(scene, key).compile({"xla_cpu_use_fusion_emitters": on})(scene, key))
+    return np.asarray(fn.lower(scene, key).compile(options)(scene, key))
 
 
 @pytest.mark.parametrize("name", ["glass_sphere", pytest.param("milk_sphere", marks=pytest.mark.slow)])
 def test_the_render_compiler_options_give_the_same_image(name):
     """The CPU render program's compiler options (`_integrator.COMPILER_OPTIONS`: XLA's
-    elemental fusion emitters, which compile faster) against XLA's default
-    MLIR fusion emitters, same key: the same computation rounded differently, checked in
-    float64, where that rounding is ~1e-15 of a value: rtol 1e-12 leaves a thousandfold
-    margin over it and fails any change of the arithmetic above 1e-12. (In float32 the two
-    programs, fused differently, differed by 1-9 ulp in a few of the 144 values of
-    milk_sphere, and by up to 3e-7 relative in 23 of glass_sphere's since the render is
-    traced without nested jits, `render._staging`; bit for bit before.)"""
+    elemental fusion emitters, which compile faster, and YNNPACK for dots and
+    convolutions but not for reductions, which renders faster) against each of them at
+    XLA's default (its MLIR fusion emitters; YNNPACK's reductions too), same key: the
+    same computation rounded differently, checked in float64, where that rounding is
+    ~1e-15 of a value: rtol 1e-12 leaves a thousandfold margin over it and fails any
+    change of the arithmetic above 1e-12. (In float32 the programs, fused differently,
+    differed by 1-9 ulp in a few of the 144 values of milk_sphere, and by up to 3e-7
+    relative in 23 of glass_sphere's since the render is traced without nested jits,
+    `render._staging`; bit for bit before.)"""
     if jax.default_backend() != "cpu":
         pytest.skip("CPU compiler options")
     from render._integrator import compiler_options
 
-    assert compiler_options("cpu") == {"xla_cpu_use_fusion_emitters": False}
+    ours_opts = compiler_options("cpu")
+    assert ours_opts["xla_cpu_use_fusion_emitters"] is False
+    assert "REDUCE" not in ours_opts["xla_cpu_experimental_ynn_fusion_type"]
     over = dict(spp=2, sss_samples=2, light_samples=1) if name == "milk_sphere" else dict(spp=2)
     scene = render.load_scene(os.path.join(SCENES, f"{name}.toml"), width=8, height=6, dtype=jnp.float64, **over)
     key = jax.random.key(5)
-    ours = _image_with_fusion_emitters(scene, key, False)
-    default = _image_with_fusion_emitters(scene, key, True)
+    ours = _image_with_options(scene, key, ours_opts)
     assert np.all(np.isfinite(ours)) and ours.max() > 0 and ours.dtype == np.float64
-    np.testing.assert_allclose(ours, default, rtol=1e-12, atol=0)
+    emitters = _image_with_options(scene, key, dict(ours_opts, xla_cpu_use_fusion_emitters=True))
+    np.testing.assert_allclose(ours, emitters, rtol=1e-12, atol=0)
+    ynn = _image_with_options(scene, key, {k: v for k, v in ours_opts.items() if k != "xla_cpu_experimental_ynn_fusion_type"})
+    np.testing.assert_allclose(ours, ynn, rtol=1e-12, atol=0)
