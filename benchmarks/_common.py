@@ -222,3 +222,17 @@ def render_worker(tree: str, scene: str, scale: float, repeat: int, devices: int
     if r.returncode != 0 or line is None:
         return None, f"exit {r.returncode}: " + r.stderr[-3000:]
     return json.loads(line[len("RESULT "):]), ""
+
+
+def loop_bodies(hlo: str) -> dict[str, list[str]]:
+    """The while-loop bodies of an optimised HLO module's text: name -> instruction lines."""
+    import re
+
+    comps, cur = {}, None
+    for line in hlo.splitlines():
+        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if m:
+            cur = comps.setdefault(m.group(1), [])
+        elif cur is not None and "=" in line:
+            cur.append(line)
+    return {name: comps[name] for name in set(re.findall(r"body=%?([\w.\-]+)", hlo)) & set(comps)}

@@ -30,26 +30,19 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import SCENES_DIR, machine_line, parser  # noqa: E402
+from _common import SCENES_DIR, loop_bodies, machine_line, parser  # noqa: E402
 
 
 def loop_body_ops(hlo: str) -> str:
     """The separate operations of the largest while loop body in an optimised HLO module
     (each is a pass over memory, a thunk of XLA's CPU runtime), by opcode; parameters,
     tuples, constants and bitcasts, which do no work, left out."""
-    comps, cur = {}, None
-    for line in hlo.splitlines():
-        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
-        if m:
-            cur = comps.setdefault(m.group(1), [])
-        elif cur is not None and "=" in line:
-            cur.append(line)
-    bodies = set(re.findall(r"body=%?([\w.\-]+)", hlo))
+    bodies = loop_bodies(hlo)
     free = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"}
     counts = []
-    for name in bodies & set(comps):
+    for lines in bodies.values():
         ops = {}
-        for line in comps[name]:
+        for line in lines:
             m = re.search(r"=\s*[^=]*?\s([a-z][\w\-]*)\(", line)
             if m and m.group(1) not in free:
                 ops[m.group(1)] = ops.get(m.group(1), 0) + 1

@@ -26,20 +26,12 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import machine_line, parser  # noqa: E402
+from _common import loop_bodies, machine_line, parser  # noqa: E402
 
 
 def body_ops(hlo: str) -> int:
     """Fusions and copies in the largest while-loop body of an optimised HLO module."""
-    comps, cur = {}, None
-    for line in hlo.splitlines():
-        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
-        if m:
-            cur = comps.setdefault(m.group(1), [])
-        elif cur is not None and "=" in line:
-            cur.append(line)
-    bodies = set(re.findall(r"body=%?([\w.\-]+)", hlo)) & set(comps)
-    counts = [sum(1 for line in comps[b] if re.search(r"\s(fusion|copy)\(", line)) for b in bodies]
+    counts = [sum(1 for line in lines if re.search(r"\s(fusion|copy)\(", line)) for lines in loop_bodies(hlo).values()]
     return max(counts, default=0)
 
 
