@@ -85,12 +85,13 @@ def main():
     if shutil.which("perf") is None:
         raise SystemExit("cpu_profile.py: `perf` is not installed (Debian: apt install linux-perf)")
     scene = C.scene_paths([a.scene])[0]
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    if a.devices > 1:
+        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={a.devices}".strip()
+        os.environ["XLA_FLAGS"] = env["XLA_FLAGS"]  # so that the machine line counts the child's devices
     print(C.machine_line())
     with tempfile.TemporaryDirectory() as tmp:
         ready, data = os.path.join(tmp, "ready"), os.path.join(tmp, "perf.data")
-        env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-        if a.devices > 1:
-            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={a.devices}".strip()
         child = subprocess.Popen([sys.executable, "-c", CHILD, scene, a.sss_model, a.resolution, str(a.spp),
                                   str(a.devices), ready], cwd=C.ROOT, env=env, stdout=subprocess.PIPE, text=True)
         while not os.path.exists(ready):
