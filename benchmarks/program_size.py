@@ -67,9 +67,9 @@ _INDEXING = {"parameter", "tuple", "get-tuple-element", "bitcast", "constant", "
              "concatenate", "iota", "convert"}
 
 
-def _frames(hlo: str) -> dict[int, str]:
-    """Stack frame id -> 'file:line:function' of its innermost frame in this project
-    (the HLO text's FileNames, FunctionNames, FileLocations and StackFrames tables)."""
+def _frames(hlo: str, tree: str) -> dict[int, str]:
+    """Stack frame id -> 'file:line function' of its innermost frame in the checkout
+    `tree` (the HLO text's FileNames, FunctionNames, FileLocations and StackFrames tables)."""
     import re
 
     tables = {"FileNames": {}, "FunctionNames": {}, "FileLocations": {}, "StackFrames": {}}
@@ -93,7 +93,7 @@ def _frames(hlo: str) -> dict[int, str]:
     for i, v in tables["StackFrames"].items():
         m = re.search(r"file_location_id=(\d+) parent_frame_id=(\d+)", v)
         parent[i] = (int(m.group(1)), int(m.group(2)))
-    root = C.ROOT.rstrip("/") + "/"
+    roots = {os.path.abspath(tree).rstrip("/") + "/", os.path.realpath(tree).rstrip("/") + "/"}
     out = {}
     for fid in parent:
         f, seen = fid, set()
@@ -102,16 +102,18 @@ def _frames(hlo: str) -> dict[int, str]:
             loc, up = parent[f]
             file, fn, line = locs[loc]
             name = files[file]
-            if "site-packages" not in name and name.startswith(root):
+            root = next((r for r in roots if name.startswith(r)), None)
+            if "site-packages" not in name and root:
                 out[fid] = f"{name[len(root):]}:{line} {funcs[fn]}"
                 break
             f = up
     return out
 
 
-def copies(hlo: str) -> tuple[int, int, dict[str, int]]:
+def copies(hlo: str, tree: str = C.ROOT) -> tuple[int, int, dict[str, int]]:
     """(computing instructions in the fusions of an optimised HLO module, how many of them
-    are copies of one in another fusion, copies per source line)."""
+    are copies of one in another fusion, copies per source line of the checkout `tree`
+    that traced it)."""
     import re
     from collections import Counter, defaultdict
 
@@ -135,7 +137,7 @@ def copies(hlo: str) -> tuple[int, int, dict[str, int]]:
             name = re.search(r'op_name="([^"]+)"', line)
             fusions[(m.group(1), int(sf.group(1)) if sf else -1, name.group(1) if name else "")].add(c)
             total += 1
-    frames = _frames(hlo)
+    frames = _frames(hlo, tree)
     where = Counter()
     for (_, sf, _), cs in fusions.items():
         if len(cs) > 1:
@@ -153,7 +155,7 @@ def measure(tree: str, scene: str, scale: float) -> tuple[tuple[int, ...], dict[
         if not line:
             raise SystemExit(f"{C.stem(scene)} with {tree} failed:\n{out.stderr[-2000:]}")
         n, ir, fus, hlo = line[0].split()[1:5]
-        total, dup, where = copies(open(hlo).read())
+        total, dup, where = copies(open(hlo).read(), tree)
         return (int(n), int(ir), int(fus), total, dup), where
 
 
