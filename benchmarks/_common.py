@@ -224,8 +224,9 @@ def render_worker(tree: str, scene: str, scale: float, repeat: int, devices: int
     return json.loads(line[len("RESULT "):]), ""
 
 
-def loop_bodies(hlo: str) -> dict[str, list[str]]:
-    """The while-loop bodies of an optimised HLO module's text: name -> instruction lines."""
+def computations(hlo: str) -> dict[str, list[str]]:
+    """The computations of an optimised HLO module's text (the entry, loop bodies,
+    branches, fused computations): name -> instruction lines."""
     import re
 
     comps, cur = {}, None
@@ -233,6 +234,16 @@ def loop_bodies(hlo: str) -> dict[str, list[str]]:
         m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
         if m:
             cur = comps.setdefault(m.group(1), [])
+        elif line.startswith("}"):
+            cur = None
         elif cur is not None and "=" in line:
             cur.append(line)
+    return comps
+
+
+def loop_bodies(hlo: str) -> dict[str, list[str]]:
+    """The while-loop bodies of an optimised HLO module's text: name -> instruction lines."""
+    import re
+
+    comps = computations(hlo)
     return {name: comps[name] for name in set(re.findall(r"body=%?([\w.\-]+)", hlo)) & set(comps)}

@@ -117,15 +117,7 @@ def copies(hlo: str, tree: str = C.ROOT) -> tuple[int, int, dict[str, int]]:
     import re
     from collections import Counter, defaultdict
 
-    comps, cur = {}, None
-    for line in hlo.splitlines():
-        m = re.match(r"^%([\w.\-]+) \(.*\{$", line)
-        if m:
-            cur = comps.setdefault(m.group(1), [])
-        elif line.startswith("}"):
-            cur = None
-        elif cur is not None and "=" in line:
-            cur.append(line)
+    comps = C.computations(hlo)
     fusions = defaultdict(set)
     total = 0
     for c in set(re.findall(r"kind=k\w+, calls=%([\w.\-]+)", hlo)):
