@@ -7,8 +7,9 @@ thread pool's workers looking for work, libc (copies, allocation), Python.
     python benchmarks/cpu_profile.py --resolution 96x96 --spp 4 --seconds 3 --top 5
 
 Needs Linux `perf` (`perf record` allowed for this user). A child process loads the scene
-(`--sss-model` overrides its translucent materials' model; "none" keeps the file's),
-compiles the render ahead of time on `--devices` CPU devices and renders it once; then
+(`render._bench.load_variant`; `--sss-model` overrides its translucent materials' model,
+"none" keeps the file's), compiles the render ahead of time on `--devices` CPU devices
+(`compile_render`, with the render's compiler options) and renders it once; then
 `perf record -F 1999 -g -p PID -- sleep SECONDS` samples it while it renders again and
 again (execution only: no tracing or compilation in the samples). Each sample is classed
 by its innermost symbol: "kernels" (code that XLA compiled, which perf sees through the
@@ -35,21 +36,19 @@ import _common as C  # noqa: E402  (puts the repository root on sys.path)
 
 CHILD = r"""
 import os, sys, time
-import numpy as np, jax, equinox as eqx
-import render
-from render._integrator import render as rr, compiler_options
+import jax
+from render._bench import compile_render, load_variant
 path, model, res, spp, dev, ready = sys.argv[1:7]
 kw = {} if model == "none" else {"sss_model": model}
-sc = render.load_scene(path, spp=int(spp), **kw)
 w, h = (int(v) for v in res.split("x"))
-sc = sc.with_camera(width=w, height=h)
+sc = load_variant(path, width=w, height=h, spp=int(spp), **kw)
 key = jax.random.key(sc.settings.seed)
-c = eqx.filter_jit(lambda s, k: rr(s, k, devices=int(dev)), compiler_options=compiler_options() or None).lower(sc, key).compile()
-np.asarray(c(sc, key))
+c = compile_render(sc, key, devices=int(dev))
+c(sc, key)
 open(ready, "w").write("1")
 n, t0 = 0, time.perf_counter()
 while not os.path.exists(ready + ".stop"):
-    np.asarray(c(sc, key))
+    c(sc, key)
     n += 1
 print("RENDER", (time.perf_counter() - t0) / max(n, 1), n)
 """
