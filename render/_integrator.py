@@ -578,6 +578,7 @@ TRACES = 0  # how many times `_render` was traced (tests assert no recompilation
 
 COMPILER_OPTIONS = {"cpu": {
     "xla_cpu_use_fusion_emitters": False,
+    "xla_backend_optimization_level": 1,
     "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION",
 }}
 """XLA options of the render program, per backend. On the CPU:
@@ -586,6 +587,11 @@ COMPILER_OPTIONS = {"cpu": {
   image (within float32 rounding; bit for bit in the benchmark's runs), XLA's compile CPU
   time 0.57x on milk_sphere, the same render time (docs/benchmarks.md "Compile time",
   `python benchmarks/compile_time.py`);
+* LLVM's optimisation level 1 for the kernels (XLA's default is 2; XLA still runs its
+  own HLO optimisations and the loop vectoriser at 1): XLA's compile CPU time 0.69-0.75x
+  on the translucent scenes, the renders as fast (0.95-1.07x across the example scenes,
+  milk_in_glass_sphere 0.70x), images within float32 rounding (docs/benchmarks.md
+  "LLVM's optimisation level 1");
 * XLA's default YNNPACK library calls for dots and convolutions, but not for reductions
   (`-reduce` of the default list): XLA hands the shading's sums over 3-vectors and samples
   to YNNPACK kernels otherwise, a library call and a thread-pool dispatch each; without
