@@ -587,8 +587,8 @@ COMPILER_OPTIONS = {"cpu": {
   image (within float32 rounding; bit for bit in the benchmark's runs), XLA's compile CPU
   time 0.57x on milk_sphere, the same render time (docs/benchmarks.md "Compile time",
   `python benchmarks/compile_time.py`);
-* LLVM's optimisation level 1 for the kernels (XLA's default is 2; XLA still runs its
-  own HLO optimisations and the loop vectoriser at 1): XLA's compile CPU time 0.69-0.75x
+* LLVM's optimisation level 1 for the kernels (XLA's default is 2; the optimised HLO is
+  the same, and LLVM's loop vectoriser still runs): XLA's compile CPU time 0.69-0.75x
   on the translucent scenes, the renders as fast (0.95-1.07x across the example scenes,
   milk_in_glass_sphere 0.70x), images within float32 rounding (docs/benchmarks.md
   "LLVM's optimisation level 1");
