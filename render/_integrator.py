@@ -590,8 +590,9 @@ COMPILER_OPTIONS = {"cpu": {
 * LLVM's optimisation level 1 for the kernels (XLA's default is 2; the optimised HLO is
   the same, and LLVM's loop vectoriser still runs): XLA's compile CPU time 0.69-0.75x
   on the translucent scenes, the renders as fast (0.95-1.07x across the example scenes,
-  milk_in_glass_sphere 0.70x), images within float32 rounding (docs/benchmarks.md
-  "LLVM's optimisation level 1");
+  milk_in_glass_sphere 0.68-0.70x), images within float32 rounding (docs/benchmarks.md
+  "LLVM's optimisation level 1"; in float64 within rtol 1e-12 of level 2,
+  `tests/test_shared_bodies.py`);
 * XLA's default YNNPACK library calls for dots and convolutions, but not for reductions
   (`-reduce` of the default list): XLA hands the shading's sums over 3-vectors and samples
   to YNNPACK kernels otherwise, a library call and a thread-pool dispatch each; without

@@ -7,8 +7,8 @@ os.environ.setdefault("GLASSMILK_NO_CACHE", "1")
 # Every program of the test processes, the ones nested in jax.grad / jvp and the tests' own
 # jits included, compiles with the options the render's top-level jit uses on the CPU
 # (render._integrator.COMPILER_OPTIONS: XLA's elemental fusion emitters, LLVM's optimisation
-# level 1, YNNPACK for dots and convolutions only). The default run took 15.3 min with the emitters against 21.1
-# without, in two clean-clone runs. Float64 values move by about an ulp with them; the
+# level 1, YNNPACK for dots and convolutions only). The default run took 15.3 min with the
+# emitters against 21.1 without, in two clean-clone runs. Float64 values move by about an ulp with them; the
 # float64 finite-difference checks bound their own rounding (test_gradients.py,
 # ROUNDING_ULPS). XLA reads XLA_FLAGS when its CPU backend
 # starts (the first computation), which importing the render does not do.

@@ -152,9 +152,10 @@ def _image_with_options(scene, key, options: dict):
 @pytest.mark.parametrize("name", ["glass_sphere", pytest.param("milk_sphere", marks=pytest.mark.slow)])
 def test_the_render_compiler_options_give_the_same_image(name):
     """The CPU render program's compiler options (`_integrator.COMPILER_OPTIONS`: XLA's
-    elemental fusion emitters, which compile faster, and YNNPACK for dots and
-    convolutions but not for reductions, which renders faster) against each of them at
-    XLA's default (its MLIR fusion emitters; YNNPACK's reductions too), same key: the
+    elemental fusion emitters and LLVM's optimisation level 1, which compile faster, and
+    YNNPACK for dots and convolutions but not for reductions, which renders faster)
+    against each of them at XLA's default (its MLIR fusion emitters; level 2; YNNPACK's
+    reductions too), same key: the
     same computation rounded differently, checked in float64, where that rounding is
     ~1e-15 of a value: rtol 1e-12 leaves a thousandfold margin over it and fails any
     change of the arithmetic above 1e-12. (In float32 the programs, fused differently,
@@ -168,6 +169,7 @@ def test_the_render_compiler_options_give_the_same_image(name):
     ours_opts = compiler_options("cpu")
     assert ours_opts["xla_cpu_use_fusion_emitters"] is False
     assert "REDUCE" not in ours_opts["xla_cpu_experimental_ynn_fusion_type"]
+    assert ours_opts["xla_backend_optimization_level"] == 1
     over = dict(spp=2, sss_samples=2, light_samples=1) if name == "milk_sphere" else dict(spp=2)
     scene = render.load_scene(os.path.join(SCENES, f"{name}.toml"), width=8, height=6, dtype=jnp.float64, **over)
     key = jax.random.key(5)
@@ -175,5 +177,7 @@ def test_the_render_compiler_options_give_the_same_image(name):
     assert np.all(np.isfinite(ours)) and ours.max() > 0 and ours.dtype == np.float64
     emitters = _image_with_options(scene, key, dict(ours_opts, xla_cpu_use_fusion_emitters=True))
     np.testing.assert_allclose(ours, emitters, rtol=1e-12, atol=0)
+    level2 = _image_with_options(scene, key, dict(ours_opts, xla_backend_optimization_level=2))
+    np.testing.assert_allclose(ours, level2, rtol=1e-12, atol=0)
     ynn = _image_with_options(scene, key, {k: v for k, v in ours_opts.items() if k != "xla_cpu_experimental_ynn_fusion_type"})
     np.testing.assert_allclose(ours, ynn, rtol=1e-12, atol=0)
